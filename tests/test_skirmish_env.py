@@ -218,7 +218,7 @@ def test_baneling_burst_hits_several_and_kills_itself() -> None:
     c.alive[0, others] = False
     c.hp[0, others] = 0.0
     c.pos[0, reserve] = (16.0, 25.5)  # a survivor far away so the battle can be won
-    c.pos[0, bane] = (15.0, 16.0)
+    c.pos[0, bane] = (15.2, 16.0)  # in contact: it bursts before the zerglings can split
     for k, z in enumerate(lings):
         c.pos[0, z] = (16.0 + 0.8 * (k % 2), 15.6 + 0.8 * (k // 2))
     sb = env.refresh()
@@ -231,6 +231,31 @@ def test_baneling_burst_hits_several_and_kills_itself() -> None:
     assert sb.terminated[0] and sb.battle_won[0]
     assert not sb.final_alive[0, bane] and sb.final_alive[0, reserve]
     assert sb.reward[0] * env.reward_scale > 4 * 35
+
+
+def test_enemy_splits_from_an_attacking_baneling_only() -> None:
+    """An attacking ally baneling 3 away makes enemy zerglings run; an idle one does not."""
+    env = make_batched("bane_vs_bane", 2, 0)
+    env.reset()
+    c = env.core
+    A = c.A
+    bane = 0
+    ling = next(i for i in range(A, c.N) if env.map.enemy_types[i - A] == "zergling")
+    others = [i for i in range(1, c.N) if i != ling]
+    c.alive[:, others] = False
+    c.hp[:, others] = 0.0
+    c.pos[:, bane] = (16.0, 13.0)
+    c.pos[:, ling] = (16.0, 16.0)
+    sb = env.refresh()
+    actions = np.zeros((2, A), dtype=np.int64)
+    actions[0, bane] = 6 + (ling - A)  # env 0: attack the zergling
+    actions[1, bane] = 1  # env 1: stop
+    assert sb.avail[0, bane, actions[0, bane]]
+    sb = env.step(actions)
+    assert not sb.terminated.any() and c.alive[:, [bane, ling]].all()  # nobody burst
+    gap = np.linalg.norm(c.pos[:, ling] - c.pos[:, bane], axis=-1)
+    assert gap[0] > 3.0  # ran faster (4.13) than the baneling chased (3.15)
+    assert gap[1] < 3.0  # attacked the idle baneling instead
 
 
 def test_auto_reset_and_truncation() -> None:

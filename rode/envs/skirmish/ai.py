@@ -7,6 +7,11 @@ centre to centre, so an enemy acquires a target slightly inside its weapon reach
 scan further and pick the ally with the most company in burst range. Enemies march in their
 spawn formation; once at the attack point they hunt the nearest ally anywhere. An enemy
 medivac heals the most damaged biological unit near it and otherwise follows its army.
+
+Enemy ground units split away from an ally baneling that is attacking within SPLIT_RADIUS,
+as SC2 players split against banelings. Without it a random policy wins bane_vs_bane 75% of
+the time: the enemy marches clumped onto the allies' banelings, so any baneling that attacks
+at all bursts several zerglings (benchmarks/skirmish_calibration.py).
 """
 
 from __future__ import annotations
@@ -21,6 +26,8 @@ ARRIVED = 3.0  # distance to the attack point at which the enemy starts to hunt
 ATTACKER_BONUS = 100.0  # score advantage of an ally that is attacking this unit
 CLUSTER_RADIUS = 2.2  # baneling burst radius: how "crowded" a target is
 CROWD_BONUS = 1.0  # distance a baneling will trade for one more unit in its burst
+SPLIT_RADIUS = 3.5  # an attacking ally baneling this close makes enemy ground units run
+SPLIT_STEP = 3.0  # how far away from that baneling they run before reconsidering
 
 
 def enemy_orders(bt: Battles) -> None:
@@ -69,6 +76,8 @@ def enemy_orders(bt: Battles) -> None:
     goal = np.broadcast_to(bt.enemy_goal, pe.shape)
     if bt.is_medivac[A:].any():
         kind, tgt, goal = _medivac_orders(bt, kind, tgt, goal)
+    if bt.is_kamikaze[:A].any():
+        kind, tgt, goal = _split_from_banelings(bt, rel, centre, kind, tgt, goal)
 
     bt.kind[:, A:] = kind
     bt.target[:, A:] = tgt
@@ -97,4 +106,29 @@ def _medivac_orders(
     kind = np.where(med, np.where(found, HEAL, MOVE), kind)
     tgt = np.where(heal_now, A + best, np.where(med, A + np.arange(bt.E)[None, :], tgt))
     goal = np.where(med[..., None], np.broadcast_to(centroid, pe.shape), goal)
+    return kind, tgt, goal
+
+
+def _split_from_banelings(
+    bt: Battles,
+    rel: np.ndarray,
+    centre: np.ndarray,
+    kind: np.ndarray,
+    tgt: np.ndarray,
+    goal: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Enemy ground units move straight away from the nearest attacking ally baneling."""
+    A = bt.A
+    threat = bt.alive[:, :A] & bt.is_kamikaze[:A][None] & (bt.kind[:, :A] == ATTACK)
+    dist = np.where(threat[:, None, :], centre, np.inf)  # [B, E, A]
+    nearest = dist.argmin(axis=-1)
+    runs = (dist.min(axis=-1) < SPLIT_RADIUS) & ~(bt.is_kamikaze | bt.is_air)[A:][None]
+    if not runs.any():
+        return kind, tgt, goal
+    toward = np.take_along_axis(rel, nearest[..., None, None], axis=2)[:, :, 0]  # [B, E, 2]
+    away = -toward / np.maximum(np.linalg.norm(toward, axis=-1, keepdims=True), 1e-9)
+    flee_to = bt.pos[:, A:] + SPLIT_STEP * away
+    kind = np.where(runs, MOVE, kind)
+    tgt = np.where(runs, A + np.arange(bt.E)[None, :], tgt)
+    goal = np.where(runs[..., None], flee_to, goal)
     return kind, tgt, goal
