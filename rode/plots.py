@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+
+from rode.analysis import pca_2d, role_shares, target_type
 
 
 def read_metrics(path: str | Path) -> list[dict]:
@@ -48,19 +51,20 @@ def plot_learning_curves(rows: list[dict], out: str | Path, title: str = "") -> 
     plt.close(fig)
 
 
-def plot_role_usage(rows: list[dict], out: str | Path) -> None:
-    """Share of role selections per logging window (paper appendix B)."""
-    pts = [(r["env_steps"], r["role_counts"]) for r in rows if r.get("role_counts")]
-    if not pts:
-        return
-    x = np.array([p[0] for p in pts])
-    counts = np.array([p[1] for p in pts], dtype=float)
-    shares = counts / counts.sum(1, keepdims=True).clip(min=1)
-    fig, ax = plt.subplots(figsize=(6, 3.2))
+def _draw_role_usage(ax: plt.Axes, x: np.ndarray, shares: np.ndarray) -> None:
     ax.stackplot(x, shares.T, labels=[f"role {j}" for j in range(shares.shape[1])])
     ax.set_xlabel("env steps")
     ax.set_ylabel("share of selections")
     ax.legend(fontsize=7, loc="upper left")
+
+
+def plot_role_usage(rows: list[dict], out: str | Path) -> None:
+    """Share of role selections per logging window (paper appendix B)."""
+    x, shares = role_shares(rows)
+    if not len(x):
+        return
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    _draw_role_usage(ax, x, shares)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
@@ -70,9 +74,7 @@ def plot_action_representations(
     z: np.ndarray, spaces: list[list[int]], labels: list[str], out: str | Path
 ) -> None:
     """2-D PCA of z_a, coloured by role action space (paper Fig. 3)."""
-    centred = z - z.mean(0)
-    _, _, vt = np.linalg.svd(centred, full_matrices=False)
-    xy = centred @ vt[:2].T if vt.shape[0] >= 2 else np.c_[centred[:, :1], np.zeros(len(z))]
+    xy = pca_2d(z)
     fig, ax = plt.subplots(figsize=(5, 4))
     role_of = {a: j for j, space in enumerate(spaces) for a in space}
     colours = [role_of.get(a, -1) for a in range(len(z))]
@@ -80,6 +82,78 @@ def plot_action_representations(
     for a, (px, py) in enumerate(xy):
         ax.annotate(labels[a] if a < len(labels) else str(a), (px, py), fontsize=6)
     ax.set_title("action representations (PCA), colour = role")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def _panel_grid(n: int, width: float, height: float) -> tuple[Any, list[plt.Axes]]:
+    """n panels, at most three per row."""
+    cols = min(n, 3)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(width * cols, height * rows), squeeze=False)
+    flat = list(axes.flat)
+    for ax in flat[n:]:
+        ax.set_visible(False)
+    return fig, flat[:n]
+
+
+def plot_seed_curves(maps: dict[str, dict[str, dict[str, list[float]]]], out: str | Path) -> None:
+    """Median test win rate with its 25-75% band per curve, one panel per map (paper Fig. 4).
+
+    ``maps[map][label]`` holds equal-length ``steps``, ``median``, ``q25`` and ``q75``.
+    """
+    fig, axes = _panel_grid(len(maps), 4.5, 3.4)
+    for ax, (map_name, curves) in zip(axes, sorted(maps.items()), strict=True):
+        for label, c in sorted(curves.items()):
+            (line,) = ax.plot(c["steps"], c["median"], label=label)
+            ax.fill_between(c["steps"], c["q25"], c["q75"], color=line.get_color(), alpha=0.25)
+        ax.set_title(map_name)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("test win rate")
+        ax.set_ylim(-0.02, 1.02)
+        if ax.has_data():
+            ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def plot_action_panels(panels: list[dict[str, Any]], out: str | Path) -> None:
+    """2-D PCA of z_a per run: attacks coloured by target unit type, moves grey and named
+    (the paper's action-representation figure). Each panel has ``title``, ``xy``, ``labels``.
+    """
+    types = sorted({t for p in panels for label in p["labels"] if (t := target_type(label))})
+    colour = {t: plt.get_cmap("tab10")(i % 10) for i, t in enumerate(types)}
+    fig, axes = _panel_grid(len(panels), 4.5, 4.0)
+    for ax, panel in zip(axes, panels, strict=True):
+        xy = np.asarray(panel["xy"], dtype=float)
+        kinds = [target_type(label) for label in panel["labels"]]
+        for t in types:
+            idx = [a for a, k in enumerate(kinds) if k == t]
+            if idx:
+                ax.scatter(xy[idx, 0], xy[idx, 1], color=colour[t], s=45, label=t)
+        moves = [a for a, k in enumerate(kinds) if k is None]
+        ax.scatter(xy[moves, 0], xy[moves, 1], color="#9a9a9a", s=45, marker="s")
+        for a in moves:
+            ax.annotate(panel["labels"][a], tuple(xy[a]), fontsize=7, color="#555555")
+        ax.set_title(panel["title"], fontsize=9)
+        ax.set_xlabel("PC 1")
+        ax.set_ylabel("PC 2")
+        if types:
+            ax.legend(fontsize=7, title="attack target", title_fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def plot_role_usage_runs(runs: list[tuple[str, np.ndarray, np.ndarray]], out: str | Path) -> None:
+    """One stacked-area panel of role-selection shares per (title, env_steps, shares) run."""
+    fig, axes = _panel_grid(len(runs), 4.5, 3.2)
+    for ax, (title, x, shares) in zip(axes, runs, strict=True):
+        _draw_role_usage(ax, x, shares)
+        ax.set_title(title, fontsize=9)
+        ax.set_ylim(0, 1)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)

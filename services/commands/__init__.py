@@ -1,5 +1,5 @@
 """Subcommands of the ``rode`` CLI: one module each, each with ``register(subparsers)``."""
 
-from services.commands import bench, eval, maps, registry, serve_clustering, train
+from services.commands import bench, eval, maps, plot, registry, serve_clustering, train
 
-COMMANDS = [train, eval, maps, bench, registry, serve_clustering]
+COMMANDS = [train, eval, maps, bench, registry, serve_clustering, plot]
