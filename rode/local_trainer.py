@@ -25,7 +25,15 @@ from rode.envs.registry import make_env
 from rode.episode_buffer import Episode, EpisodeBuffer
 from rode.learner import Learner
 from rode.networks import RodeNetworks
-from rode.reporting import append_row, role_counts, run_metadata, say, summarize, write_run_plots
+from rode.reporting import (
+    RunRecord,
+    append_row,
+    role_counts,
+    run_metadata,
+    say,
+    summarize,
+    write_run_plots,
+)
 from rode.role_action_spaces import Clusterer
 
 CheckpointSink = Callable[[Checkpoint], str]
@@ -92,6 +100,7 @@ class LocalTrainer:
         clusterer: Clusterer | None = None,
         sink: CheckpointSink | None = None,
         quiet: bool = False,
+        name: str | None = None,
     ) -> None:
         self.config, self.run_dir, self.quiet = config, Path(run_dir), quiet
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -108,7 +117,13 @@ class LocalTrainer:
             next_eval=0, next_log=config.log_interval, next_checkpoint=config.checkpoint_interval
         )
         self.metrics_path = self.run_dir / "metrics.jsonl"
+        self.record = RunRecord(self.run_dir, name or self.run_dir.name, config, self.spec)
         self.last_checkpoint: str | None = None
+        self.stop_requested = False
+
+    def request_stop(self) -> None:
+        """End the loop at the next step with a checkpoint (safe from a signal handler)."""
+        self.stop_requested = True
 
     # -- checkpoints -------------------------------------------------------------------------
 
@@ -134,6 +149,7 @@ class LocalTrainer:
 
     def save(self) -> str:
         self.last_checkpoint = self.sink(self.checkpoint())
+        self.record.checkpoint_saved(self.last_checkpoint)
         return self.last_checkpoint
 
     # -- the loop ------------------------------------------------------------------------------
@@ -170,7 +186,7 @@ class LocalTrainer:
         window = _Window(p.env_steps)
         last_said = time.perf_counter()
         row: dict[str, Any] = {}
-        while p.env_steps < cfg.steps:
+        while p.env_steps < cfg.steps and not self.stop_requested:
             finished = self.actor.step(cfg.epsilon_at(p.env_steps))
             p.env_steps += self.env.num_envs
             for ep in finished:
@@ -183,7 +199,13 @@ class LocalTrainer:
                 for key, value in learner.update(self.buffer.sample(cfg.batch_size)).items():
                     window.losses.setdefault(key, []).append(value)
                 credit -= 1.0
-            learner.maybe_fit_roles(p.env_steps)
+            if learner.maybe_fit_roles(p.env_steps):
+                self.record.role_fit(
+                    p.env_steps,
+                    learner.role_space_version,
+                    learner.networks.action_repr,
+                    learner.role_action_spaces,
+                )
             last = p.env_steps >= cfg.steps
             if p.env_steps >= p.next_eval or last:
                 p.last_test = evaluate(
@@ -204,7 +226,7 @@ class LocalTrainer:
                 p.next_checkpoint += cfg.checkpoint_interval
         self.save()
         self.write_plots()
-        return row
+        return row | {"stopped": self.stop_requested}
 
     def write_plots(self) -> None:
         write_run_plots(

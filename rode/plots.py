@@ -16,7 +16,11 @@ from rode.analysis import pca_2d, role_shares, target_type
 
 
 def read_metrics(path: str | Path) -> list[dict]:
-    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    """Rows of a metrics.jsonl (none yet for a run stopped before its first row)."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def _series(rows: list[dict], key: str) -> tuple[np.ndarray, np.ndarray]:

@@ -1,6 +1,6 @@
 """What a run reports, shared by the one-process trainer and the distributed driver:
-episode summaries, role counts, the progress line, metrics.jsonl rows, checkpoint metadata and
-the PNG figures written next to them."""
+episode summaries, role counts, the progress line, metrics.jsonl rows, checkpoint metadata,
+the run record (run.json, role_fits.jsonl) and the PNG figures written next to them."""
 
 from __future__ import annotations
 
@@ -78,6 +78,63 @@ def rotate_metrics(run_dir: Path) -> Path | None:
 def append_row(path: Path, row: dict[str, Any]) -> None:
     with path.open("a") as f:
         f.write(json.dumps(row) + "\n")
+
+
+class RunRecord:
+    """The files beside metrics.jsonl that ``rode plot`` and ``benchmarks/reproduce.py`` read.
+
+    ``run.json`` says what the run is (name, config, env sizes, latest checkpoint reference);
+    ``role_fits.jsonl`` holds z_a and the role action spaces at every clustering, so the
+    representation at t_e survives later refits.
+    """
+
+    def __init__(self, run_dir: Path, name: str, config: Config, spec: EnvSpec) -> None:
+        self.path = run_dir / "run.json"
+        self.fits_path = run_dir / "role_fits.jsonl"
+        previous = json.loads(self.path.read_text()) if self.path.exists() else {}
+        self.info: dict[str, Any] = {
+            "name": name,
+            "map": config.map,
+            "algo": config.algo,
+            "ablation": config.ablation,
+            "seed": config.seed,
+            "config": config.to_dict(),
+            "spec": dict(vars(spec)),
+            "checkpoint": previous.get("checkpoint"),
+        }
+        self._write()
+        self.fit_version = (
+            max(json.loads(line)["role_space_version"] for line in self.fits_path.open())
+            if self.fits_path.exists() and self.fits_path.stat().st_size
+            else 0
+        )
+
+    def _write(self) -> None:
+        tmp = self.path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(self.info, indent=1) + "\n")
+        tmp.replace(self.path)
+
+    def checkpoint_saved(self, ref: str) -> None:
+        self.info["checkpoint"] = ref
+        self._write()
+
+    def role_fit(
+        self, env_steps: int, version: int, action_repr: torch.Tensor, spaces: list[list[int]]
+    ) -> None:
+        """Append one clustering (once per role-space version)."""
+        if version <= self.fit_version:
+            return
+        self.fit_version = version
+        append_row(
+            self.fits_path,
+            {
+                "env_steps": env_steps,
+                "role_space_version": version,
+                "action_labels": self.info["spec"]["action_labels"],
+                "action_repr": np.round(action_repr.cpu().double().numpy(), 5).tolist(),
+                "role_action_spaces": spaces,
+            },
+        )
 
 
 def run_metadata(

@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from rode.checkpoint import Checkpoint, CheckpointError
@@ -136,13 +138,14 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.local:
             trainer = LocalTrainer(
-                config, run_dir, _clusterer(address), sink=save, quiet=args.quiet
+                config, run_dir, _clusterer(address), sink=save, quiet=args.quiet, name=name
             )
         else:
             trainer = _distributed(args, config, run_dir, name, address, save)
         if resume is not None:
             trainer.restore(resume)
-        final = trainer.run()
+        with _stop_on_signal(trainer.request_stop):
+            final = trainer.run()
     except UnknownEnvError as exc:
         raise UsageError(str(exc)) from None
     finally:
@@ -151,7 +154,29 @@ def run(args: argparse.Namespace) -> int:
     summary = {"checkpoint": trainer.last_checkpoint, "run_dir": str(run_dir), **final}
     print(json.dumps(summary), file=sys.stdout)
     print(f"saved {trainer.last_checkpoint}; metrics and plots in {run_dir}", file=sys.stderr)
+    if trainer.stop_requested:
+        print(f"stopped early; continue with --resume {name}", file=sys.stderr)
     return 0
+
+
+@contextmanager
+def _stop_on_signal(request_stop: Callable[[], None]) -> Iterator[None]:
+    """SIGTERM or Ctrl-C ends training at the next step with a checkpoint; a second one kills.
+
+    Queues (``benchmarks/reproduce.py``) and schedulers stop runs this way and lose nothing.
+    """
+
+    def on_signal(signum: int, _frame: object) -> None:
+        signal.signal(signum, previous[signum])
+        print(f"{signal.Signals(signum).name}: saving a checkpoint, then stopping", file=sys.stderr)
+        request_stop()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def _distributed(

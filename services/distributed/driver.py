@@ -22,7 +22,7 @@ from rode.checkpoint import Checkpoint
 from rode.config import Config
 from rode.envs.registry import make_env
 from rode.local_trainer import EVAL_SEED_OFFSET, PROGRESS_SECONDS, Progress
-from rode.reporting import append_row, run_metadata, say, write_run_plots
+from rode.reporting import RunRecord, append_row, run_metadata, say, write_run_plots
 from services.distributed import metrics
 from services.distributed.replay_learner import ReplayLearner
 from services.distributed.rollout import EvalWorker, RolloutWorker
@@ -80,6 +80,8 @@ class DistributedTrainer:
         self.progress = Progress(
             next_log=config.log_interval, next_checkpoint=config.checkpoint_interval
         )
+        self.record = RunRecord(self.run_dir, options.run, config, self.spec)
+        self.stop_requested = False
         self.last_checkpoint: str | None = None
         self.last_sources: dict[str, list[int]] = {}
         self.saved_versions = 0
@@ -101,6 +103,10 @@ class DistributedTrainer:
         )
         self.incarnations = dict.fromkeys(range(options.actors), 0)
         self.workers: dict[int, Any] = {}
+
+    def request_stop(self) -> None:
+        """End the run at the next poll with a checkpoint (safe from a signal handler)."""
+        self.stop_requested = True
 
     # -- the learner, guarded: its death ends the run with a one-line message ----------------
 
@@ -158,6 +164,7 @@ class DistributedTrainer:
         )
         ckpt.documents["driver"] = vars(self.progress)
         self.last_checkpoint = self.sink(ckpt)
+        self.record.checkpoint_saved(self.last_checkpoint)
         self.saved_versions += 1
         metrics.gauge("rode_registry_versions").set(self.saved_versions, tags=self.tags)
         metrics.gauge("rode_checkpoint_env_steps").set(stats["env_steps"], tags=self.tags)
@@ -188,7 +195,7 @@ class DistributedTrainer:
         clock = (time.perf_counter(), stats["env_steps"])
         last_said = time.perf_counter()
         row: dict[str, Any] = {}
-        while stats["env_steps"] < cfg.steps:
+        while stats["env_steps"] < cfg.steps and not self.stop_requested:
             ready, _ = ray.wait(list(inflight), num_returns=1, timeout=1.0)
             for ref in ready:
                 actor_id = inflight.pop(ref)
@@ -203,6 +210,12 @@ class DistributedTrainer:
                 p.last_test = ray.get(eval_ref)
                 eval_ref = None
             stats = self._learner_call("stats")
+            if stats["role_space_version"] > self.record.fit_version:
+                self.record.role_fit(
+                    stats["env_steps"],
+                    stats["role_space_version"],
+                    *self._learner_call("action_repr"),
+                )
             if stats["env_steps"] >= p.next_eval and eval_ref is None:
                 eval_ref = self._eval.evaluate.remote(
                     cfg.eval_episodes, cfg.seed + EVAL_SEED_OFFSET
@@ -246,7 +259,7 @@ class DistributedTrainer:
         write_run_plots(self.run_dir, cfg, self.spec, action_repr, spaces)
         ray.kill(self._eval)
         ray.kill(self._learner)
-        return row
+        return row | {"stopped": self.stop_requested}
 
     def _say(self, row: dict[str, Any]) -> None:
         if not self.quiet:

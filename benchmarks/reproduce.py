@@ -1,0 +1,289 @@
+"""Reproduce the paper on skirmish: a resumable queue of ``rode train`` runs, then the figures.
+
+    python benchmarks/reproduce.py list [EXP ...]        # each run: env steps done / budget
+    python benchmarks/reproduce.py run EXP ... [--parallel 2] [--hours 2.5] [--steps N]
+    python benchmarks/reproduce.py report EXP ...        # JSON + PNG into benchmarks/results/
+
+``--root DIR`` (before the verb) keeps runs and registry elsewhere than ``runs/reproduce``.
+
+Every run is one ``rode train --local`` process with its run dir under
+``runs/reproduce/<exp>/<run>`` and its checkpoints in the file registry
+``runs/reproduce/registry``. The registry is the queue's memory: a run whose latest checkpoint
+has reached its budget is done, any other continues with ``--resume``. At the ``--hours``
+deadline (or on Ctrl-C) the queue sends its children SIGTERM; they save a checkpoint and exit,
+so the same command continues the grid in a later session. ``--steps`` caps every budget for a
+first pass (say 200K); running again without it extends the same runs to the full budget.
+
+Experiments (issue 7; paper sections 4.1-4.3 and appendix D):
+  repr        action representations at t_e=50K on 4 maps, 3 seeds (ARI of attack clusters)
+  benchmark   RODE vs QMIX, 1M steps, the five hard and super-hard maps, 3 seeds
+  vdn         VDN on the same maps and budget
+  easy        RODE, QMIX, VDN on the easy maps 2s3z and 3s5z
+  ablation    full/random spaces, no action representations, both; two super-hard maps
+  interval    role interval c in {3, 5, 7} on 3s_vs_5z
+  transfer    RODE on corridor with fixed-size observations, for zero-shot corridor_2x/3x
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from services.registry import RegistryError, open_registry  # noqa: E402
+
+RUNS = ROOT / "runs" / "reproduce"
+RESULTS = ROOT / "benchmarks" / "results" / "reproduce"
+RODE = str(ROOT / ".venv" / "bin" / "rode")
+SEEDS = (0, 1, 2)
+KEEP_VERSIONS = 2  # registry versions kept per run once it exits (the latest plus one)
+STATUS_SECONDS = 60.0
+
+HARD = ("5m_vs_6m", "3s_vs_5z")
+SUPER_HARD = ("corridor", "3s5z_vs_3s6z", "6h_vs_8z")
+EASY = ("2s3z", "3s5z")
+REPR_MAPS = ("corridor", "3s5z_vs_3s6z", "MMM2", "2c_vs_64zg")
+ABLATION_MAPS = ("3s5z_vs_3s6z", "corridor")  # where the paper's RODE leads most
+ABLATIONS = ("full_spaces", "random_spaces", "no_repr", "full_no_repr")
+TRANSFER_SETS = (
+    "obs_allies=5",
+    "obs_enemies=24",
+    "agent_id_input=false",
+    "last_action_input=false",
+)
+# Every queued run checkpoints often enough that a killed process loses little.
+COMMON_SETS = ("checkpoint_interval=50000",)
+
+
+@dataclass(frozen=True)
+class Run:
+    """One ``rode train`` invocation of an experiment grid."""
+
+    exp: str
+    map: str
+    algo: str
+    seed: int
+    steps: int
+    ablation: str = "none"
+    sets: tuple[str, ...] = ()
+
+    @property
+    def name(self) -> str:
+        parts = [self.exp, self.algo]
+        if self.ablation != "none":
+            parts.append(self.ablation)
+        parts += [s.replace("role_interval=", "c") for s in self.sets if "role_interval" in s]
+        return "-".join([*parts, self.map.replace("/", "-"), f"s{self.seed}"])
+
+    def run_dir(self, root: Path) -> Path:
+        return root / self.exp / self.name
+
+    def command(self, root: Path, steps: int, resume: bool) -> list[str]:
+        cmd = [RODE, "train", "--local", "--map", self.map, "--algo", self.algo]
+        cmd += ["--ablation", self.ablation, "--seed", str(self.seed), "--steps", str(steps)]
+        cmd += ["--run-dir", str(self.run_dir(root)), "--name", self.name]
+        cmd += ["--registry", registry_url(root), "--clustering", "inline"]
+        for s in (*COMMON_SETS, *self.sets):
+            cmd += ["--set", s]
+        return cmd + (["--resume", f"{self.name}@latest"] if resume else [])
+
+
+def _grid(exp: str, maps: tuple[str, ...], algos: tuple[str, ...], steps: int) -> list[Run]:
+    return [Run(exp, m, a, s, steps) for m in maps for a in algos for s in SEEDS]
+
+
+EXPERIMENTS: dict[str, list[Run]] = {
+    "repr": _grid("repr", REPR_MAPS, ("rode",), 50_000),
+    "benchmark": _grid("benchmark", HARD + SUPER_HARD, ("rode", "qmix"), 1_000_000),
+    "vdn": _grid("vdn", HARD + SUPER_HARD, ("vdn",), 1_000_000),
+    "easy": _grid("easy", EASY, ("rode", "qmix", "vdn"), 1_000_000),
+    "ablation": [
+        Run("ablation", m, "rode", s, 1_000_000, ablation=a)
+        for m in ABLATION_MAPS
+        for a in ABLATIONS
+        for s in SEEDS
+    ],
+    "interval": [
+        Run("interval", "3s_vs_5z", "rode", s, 1_000_000, sets=(f"role_interval={c}",))
+        for c in (3, 5, 7)
+        for s in SEEDS
+    ],
+    "transfer": [Run("transfer", "corridor", "rode", 0, 2_000_000, sets=TRANSFER_SETS)],
+}
+
+
+def registry_url(root: Path) -> str:
+    return f"file://{root / 'registry'}"
+
+
+def done_steps(root: Path, run: Run) -> int:
+    """Env steps of the run's latest checkpoint (0 when it has none)."""
+    try:
+        record = open_registry(registry_url(root)).show(f"{run.name}@latest")
+    except RegistryError:
+        return 0
+    return int(record["metadata"]["env_steps"])
+
+
+def _runs(names: list[str]) -> list[Run]:
+    return [r for n in names or list(EXPERIMENTS) for r in EXPERIMENTS[n]]
+
+
+def cmd_list(args: argparse.Namespace) -> None:
+    for run in _runs(args.experiments):
+        steps = done_steps(args.root, run)
+        mark = "done" if steps >= run.steps else ("part" if steps else "todo")
+        print(f"{mark}  {steps:>9,d}/{run.steps:>9,d}  {run.name}")
+
+
+def _last_progress(log: Path) -> str:
+    """The latest progress line of a child's log, for the queue's status line."""
+    if not log.exists():
+        return ""
+    with log.open("rb") as f:
+        f.seek(max(0, log.stat().st_size - 4096))
+        lines = [ln for ln in f.read().decode(errors="replace").splitlines() if "steps/s" in ln]
+    return lines[-1].strip() if lines else ""
+
+
+def cmd_run(args: argparse.Namespace) -> None:
+    deadline = time.time() + args.hours * 3600 if args.hours else float("inf")
+    root = args.root
+    pending = [r for r in _runs(args.experiments) if done_steps(root, r) < _budget(r, args.steps)]
+    print(f"{len(pending)} runs to go; --parallel {args.parallel}", flush=True)
+    stopping = False
+
+    def stop(signum: int, _frame: object) -> None:
+        nonlocal stopping
+        stopping = True
+
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        _drive(root, pending, args, deadline, lambda: stopping)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _drive(
+    root: Path,
+    pending: list[Run],
+    args: argparse.Namespace,
+    deadline: float,
+    stopping: Callable[[], bool],
+) -> None:
+    """Keep ``--parallel`` children busy until the grid is done or it is time to stop."""
+    active: dict[subprocess.Popen, Run] = {}
+    told: set[subprocess.Popen] = set()  # a second SIGTERM would kill a child mid-save
+    last_status = 0.0
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    while pending or active:
+        if stopping() or time.time() > deadline:
+            pending = []
+            for proc in active.keys() - told:
+                proc.send_signal(signal.SIGTERM)
+                told.add(proc)
+        while pending and len(active) < args.parallel and not stopping():
+            run = pending.pop(0)
+            resume = done_steps(root, run) > 0
+            run.run_dir(root).mkdir(parents=True, exist_ok=True)
+            cmd = run.command(root, _budget(run, args.steps), resume)
+            print(f"start {run.name}{' (resume)' if resume else ''}", flush=True)
+            with (run.run_dir(root) / "train.log").open("a") as log:
+                active[subprocess.Popen(cmd, stdout=log, stderr=log, env=env, cwd=ROOT)] = run
+        time.sleep(2.0)
+        for proc in [p for p in active if p.poll() is not None]:
+            run = active.pop(proc)
+            open_registry(registry_url(root)).gc(run.name, KEEP_VERSIONS)
+            steps = done_steps(root, run)
+            print(f"exit {proc.returncode} {run.name} at {steps:,d} steps", flush=True)
+        if time.time() - last_status > STATUS_SECONDS and active:
+            for run in active.values():
+                log = run.run_dir(root) / "train.log"
+                print(f"  {run.name}: {_last_progress(log)}", flush=True)
+            last_status = time.time()
+
+
+def _budget(run: Run, cap: int | None) -> int:
+    return min(run.steps, cap) if cap else run.steps
+
+
+def cmd_report(args: argparse.Namespace) -> None:
+    """``rode plot`` per experiment (per map for grids), results into benchmarks/results/."""
+    root = args.root
+    for exp in args.experiments or list(EXPERIMENTS):
+        runs = [r for r in EXPERIMENTS[exp] if (r.run_dir(root) / "metrics.jsonl").exists()]
+        if not runs:
+            print(f"{exp}: no runs yet")
+            continue
+        out = args.out / exp
+        dirs = [str(r.run_dir(root)) for r in runs]
+        subprocess.run([RODE, "plot", *dirs, "--out", str(out)], check=True, cwd=ROOT)
+        table = [_summary(root, r) for r in runs]
+        (out / "runs.json").write_text(json.dumps(table, indent=1) + "\n")
+        print(f"wrote {out / 'runs.json'}")
+
+
+def _summary(root: Path, run: Run) -> dict[str, object]:
+    """What a run reached: its budget, steps done, wall time and last test win rate."""
+    lines = (run.run_dir(root) / "metrics.jsonl").read_text().splitlines()
+    rows = [json.loads(ln) for ln in lines]
+    tests = [r for r in rows if r.get("test_battle_won_mean") is not None]
+    return {
+        "run": run.name,
+        "map": run.map,
+        "algo": run.algo,
+        "ablation": run.ablation,
+        "sets": list(run.sets),
+        "seed": run.seed,
+        "budget": run.steps,
+        "env_steps": done_steps(root, run),
+        "test_win_rate": tests[-1]["test_battle_won_mean"] if tests else None,
+        "test_return": tests[-1].get("test_return_mean") if tests else None,
+        "wall_hours": round(_wall_seconds(rows) / 3600, 2),
+    }
+
+
+def _wall_seconds(rows: list[dict]) -> float:
+    """Training time from the logged rates (sums across resumes, excludes time stopped)."""
+    total, prev = 0.0, 0
+    for r in rows:
+        if r.get("steps_per_s"):
+            total += (r["env_steps"] - prev) / r["steps_per_s"]
+        prev = r["env_steps"]
+    return total
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--root", type=Path, default=RUNS, help="run dirs and registry")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("list", help="each run's env steps against its budget")
+    p.add_argument("experiments", nargs="*", choices=list(EXPERIMENTS))
+    p.set_defaults(func=cmd_list)
+    p = sub.add_parser("run", help="run or continue the grid's unfinished runs")
+    p.add_argument("experiments", nargs="+", choices=list(EXPERIMENTS))
+    p.add_argument("--parallel", type=int, default=2, help="runs at once (one core each)")
+    p.add_argument("--hours", type=float, help="stop every run (with a checkpoint) after this")
+    p.add_argument("--steps", type=int, help="cap every budget (a first pass)")
+    p.set_defaults(func=cmd_run)
+    p = sub.add_parser("report", help="figures and tables into benchmarks/results/reproduce")
+    p.add_argument("experiments", nargs="*", choices=list(EXPERIMENTS))
+    p.add_argument("--out", type=Path, default=RESULTS)
+    p.set_defaults(func=cmd_report)
+    args = ap.parse_args()
+    args.func(args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,65 @@
+"""The reproduction queue: its grids are valid configs, and it stops and continues losslessly."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from rode.config import build_config, parse_sets
+from rode.envs.registry import map_preset
+
+ROOT = Path(__file__).resolve().parent.parent
+_spec = importlib.util.spec_from_file_location("reproduce", ROOT / "benchmarks" / "reproduce.py")
+reproduce = importlib.util.module_from_spec(_spec)
+sys.modules["reproduce"] = reproduce
+_spec.loader.exec_module(reproduce)
+
+
+def test_every_grid_run_is_a_valid_config_with_a_unique_name() -> None:
+    runs = [r for grid in reproduce.EXPERIMENTS.values() for r in grid]
+    assert len({r.name for r in runs}) == len(runs)
+    for r in runs:
+        sets = dict(parse_sets([*reproduce.COMMON_SETS, *r.sets]))
+        overrides = {"algo": r.algo, "ablation": r.ablation, "seed": r.seed, "steps": r.steps}
+        config = build_config(r.map, map_preset(r.map), None, {**sets, **overrides})
+        assert config.map == r.map and config.steps == r.steps
+
+
+def _queue(root: Path, monkeypatch: pytest.MonkeyPatch, **kw: object) -> None:
+    args = {"root": root, "experiments": ["toy"], "parallel": 1, "hours": None, "steps": None}
+    reproduce.cmd_run(argparse.Namespace(**{**args, **kw}))
+
+
+def test_queue_stops_with_a_checkpoint_and_continues(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = reproduce.Run(
+        "toy",
+        "toy/rendezvous",
+        "rode",
+        0,
+        400_000,
+        sets=("clustering_start_steps=1000", "eval_episodes=4", "log_interval=1000"),
+    )
+    monkeypatch.setitem(reproduce.EXPERIMENTS, "toy", [run])
+    _queue(tmp_path, monkeypatch, hours=25 / 3600)  # stopped by the deadline
+    first = reproduce.done_steps(tmp_path, run)
+    assert 0 < first < run.steps
+    info = json.loads((run.run_dir(tmp_path) / "run.json").read_text())
+    assert info["checkpoint"].startswith(run.name + "@")
+    fits = (run.run_dir(tmp_path) / "role_fits.jsonl").read_text().splitlines()
+    assert json.loads(fits[0])["env_steps"] >= 1000
+
+    _queue(tmp_path, monkeypatch, steps=first + 1000)  # continues where it stopped
+    assert reproduce.done_steps(tmp_path, run) == first + 1000
+    log = capsys.readouterr().out
+    assert "(resume)" in log and "exit 0" in log
+    rows = [json.loads(x) for x in (run.run_dir(tmp_path) / "metrics.jsonl").open()]
+    assert rows[-1]["env_steps"] == first + 1000
+    kept = reproduce.open_registry(reproduce.registry_url(tmp_path)).list(run.name)
+    assert len(kept) <= reproduce.KEEP_VERSIONS
