@@ -19,6 +19,8 @@ ALGOS = ("rode", "qmix", "vdn")
 ABLATIONS = ("none", "full_spaces", "random_spaces", "no_repr", "full_no_repr", "fc_selector")
 ROLE_RETURNS = ("paper", "smdp")
 CHOICES = {"algo": ALGOS, "ablation": ABLATIONS, "role_return": ROLE_RETURNS}
+# Config keys passed to ``make_env``; only skirmish maps understand them.
+ENV_OPTION_KEYS = ("obs_allies", "obs_enemies")
 
 
 class ConfigError(ValueError):
@@ -41,6 +43,10 @@ class Config:
     hypernet_hidden_dim: int = 64
     agent_id_input: bool = True
     last_action_input: bool = True
+    # Fixed-size observations of the nearest N allies / enemies (skirmish maps; paper 4.3's
+    # transfer setup). 0 = SMAC's default layout, every unit in its own slot.
+    obs_allies: int = 0
+    obs_enemies: int = 0
 
     # RODE (paper section 2). n_roles = 0 picks k by silhouette.
     n_roles: int = 3
@@ -92,6 +98,10 @@ class Config:
         """Role heads allocated up front; with ``n_roles: 0`` the silhouette search's k_max."""
         return self.n_roles or 8
 
+    def env_options(self) -> dict[str, int]:
+        """Options for ``make_env`` that shape the observation; {} for SMAC's default layout."""
+        return {k: getattr(self, k) for k in ENV_OPTION_KEYS if getattr(self, k)}
+
     def validate(self) -> Config:
         for key, choices in CHOICES.items():
             if getattr(self, key) not in choices:
@@ -100,6 +110,9 @@ class Config:
         for key in positive:
             if getattr(self, key) <= 0:
                 raise ConfigError(f"{key}={getattr(self, key)}: must be positive")
+        for key in ENV_OPTION_KEYS:
+            if getattr(self, key) < 0:
+                raise ConfigError(f"{key}={getattr(self, key)}: must be 0 (all units) or positive")
         if self.n_roles < 0 or (self.n_roles == 1 and self.uses_roles):
             raise ConfigError(f"n_roles={self.n_roles}: must be 0 (auto) or at least 2")
         if self.batch_size > self.buffer_size:

@@ -45,7 +45,7 @@ def evaluate(
     map_name: str, networks: RodeNetworks, config: Config, episodes: int, seed: int
 ) -> dict[str, float]:
     """Greedy play (epsilon 0 for roles and actions) on env instances of its own."""
-    env = make_env(map_name, min(config.num_envs, episodes), seed)
+    env = make_env(map_name, min(config.num_envs, episodes), seed, **config.env_options())
     try:
         actor = Actor(env, networks, config.role_interval, seed)
         return summarize(run_episodes(actor, episodes, epsilon=0.0), prefix="test_")
@@ -107,7 +107,7 @@ class LocalTrainer:
         torch.manual_seed(config.seed)
         if config.learner_threads:
             torch.set_num_threads(config.learner_threads)
-        self.env = make_env(config.map, config.num_envs, config.seed)
+        self.env = make_env(config.map, config.num_envs, config.seed, **config.env_options())
         self.spec: EnvSpec = self.env.spec
         self.learner = Learner(self.spec, config, clusterer)
         self.actor = Actor(self.env, self.learner.networks, config.role_interval, config.seed)

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from rode.config import Config, ConfigError, apply, build_config, parse_sets, read_file
-from rode.envs.registry import map_preset
+from rode.envs.registry import UnknownEnvError, make_env, map_preset
 
 
 def test_unknown_key_is_named() -> None:
@@ -100,3 +100,19 @@ def test_epsilon_schedule() -> None:
     assert cfg.epsilon_at(0) == pytest.approx(1.0)
     assert cfg.epsilon_at(50) == pytest.approx(0.55)
     assert cfg.epsilon_at(1000) == pytest.approx(0.1)
+
+
+def test_fixed_size_observation_keys() -> None:
+    """The transfer run's ``--set`` lines (rode.transfer) parse; 0 keeps SMAC's layout."""
+    assert Config().env_options() == {}
+    sets = ["obs_allies=5", "obs_enemies=24", "agent_id_input=false", "last_action_input=false"]
+    cfg = build_config("corridor", map_preset("corridor"), sets=parse_sets(sets))
+    assert cfg.env_options() == {"obs_allies": 5, "obs_enemies": 24}
+    assert cfg.agent_id_input is False and cfg.last_action_input is False
+    assert make_env(cfg.map, 1, 0, **cfg.env_options()).spec.obs_dim == 156
+    assert make_env("corridor_2x", 1, 0, **cfg.env_options()).spec.obs_dim == 156
+    for key in ("obs_allies", "obs_enemies"):
+        with pytest.raises(ConfigError, match=key):
+            apply(Config(), {key: -1}).validate()
+        with pytest.raises(UnknownEnvError, match=key):
+            make_env("toy/rendezvous", 1, 0, **apply(Config(), {key: 3}).env_options())

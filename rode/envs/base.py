@@ -24,7 +24,8 @@ class EnvSpec:
     state_dim: int
     n_actions: int
     episode_limit: int
-    # Human-readable meaning of each action (e.g. "attack:zergling"); used by plots only.
+    # Human-readable meaning of each action (e.g. "attack:zergling"): for plots, and for
+    # rode.transfer, which matches the actions of two maps by it.
     action_labels: tuple[str, ...] = field(default=())
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
+from rode.config import ENV_OPTION_KEYS
 from rode.envs.base import BatchedEnv
 
 
@@ -28,25 +29,28 @@ def make_env(name: str, num_envs: int, seed: int, **options: Any) -> BatchedEnv:
     """Build ``num_envs`` environments of ``name``, seeded from ``seed``."""
     from rode.envs import toy
 
-    if name in toy.TASKS:
-        return toy.make_batched(name, num_envs, seed, **options)
     map_name = _skirmish_map_name(name)
     if map_name is not None:
         from rode.envs import skirmish
 
         return skirmish.make_batched(map_name, num_envs, seed, **options)
-    if "/" in name:
-        from rode.envs.pettingzoo_adapter import PettingZooBatchedEnv
+    if name not in toy.TASKS and "/" not in name:
+        raise UnknownEnvError(f"unknown map {name!r}; valid names: {', '.join(known_names())}")
+    for key in ENV_OPTION_KEYS:
+        if key in options:
+            raise UnknownEnvError(f"{key} applies to skirmish maps only, not to {name!r}")
+    if name in toy.TASKS:
+        return toy.make_batched(name, num_envs, seed, **options)
+    from rode.envs.pettingzoo_adapter import PettingZooBatchedEnv
 
-        module_path, _, _ = name.partition(":")
-        try:
-            module = importlib.import_module(module_path.replace("/", "."))
-        except ImportError as exc:
-            raise UnknownEnvError(f"unknown env {name!r}: cannot import {module_path}") from exc
-        if not hasattr(module, "parallel_env"):
-            raise UnknownEnvError(f"unknown env {name!r}: {module_path} has no parallel_env()")
-        return PettingZooBatchedEnv(module.parallel_env, num_envs, seed, name=name, **options)
-    raise UnknownEnvError(f"unknown map {name!r}; valid names: {', '.join(known_names())}")
+    module_path, _, _ = name.partition(":")
+    try:
+        module = importlib.import_module(module_path.replace("/", "."))
+    except ImportError as exc:
+        raise UnknownEnvError(f"unknown env {name!r}: cannot import {module_path}") from exc
+    if not hasattr(module, "parallel_env"):
+        raise UnknownEnvError(f"unknown env {name!r}: {module_path} has no parallel_env()")
+    return PettingZooBatchedEnv(module.parallel_env, num_envs, seed, name=name, **options)
 
 
 def known_names() -> list[str]:

@@ -1,4 +1,7 @@
-"""``rode eval``: greedy play of a checkpoint (a directory or a registry reference)."""
+"""``rode eval``: greedy play of a checkpoint (a directory or a registry reference).
+
+``--map`` with another map's sizes transfers the policy zero-shot (``rode.transfer``).
+"""
 
 from __future__ import annotations
 
@@ -11,9 +14,13 @@ from rode.config import Config, ConfigError, apply
 from rode.envs.registry import UnknownEnvError, make_env
 from rode.local_trainer import evaluate
 from rode.networks import RodeNetworks
+from rode.transfer import TransferError, saved_spec, transfer_networks
 from services.commands.train import DEFAULT_REGISTRY
 from services.errors import UsageError
 from services.registry import RegistryError, open_registry
+
+# Sizes that fix the network shapes; a map that differs in any needs a transfer.
+SIZE_KEYS = ("n_agents", "obs_dim", "state_dim", "n_actions")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -41,22 +48,28 @@ def run(args: argparse.Namespace) -> int:
         ckpt = load(args.checkpoint, args.registry, args.artifacts)
         config = apply(Config(), ckpt.metadata["config"])
         map_name = args.map or config.map
-        env = make_env(map_name, 1, args.seed)
+        env = make_env(map_name, 1, args.seed, **config.env_options())
         spec = env.spec
         env.close()
     except (CheckpointError, RegistryError, ConfigError, UnknownEnvError) as exc:
         raise UsageError(str(exc)) from None
-    saved = ckpt.metadata["spec"]
-    for key in ("n_agents", "obs_dim", "state_dim", "n_actions"):
-        if saved[key] != getattr(spec, key):
+    saved = saved_spec(ckpt)
+    transferred_from = None
+    if all(getattr(saved, key) == getattr(spec, key) for key in SIZE_KEYS):
+        networks = RodeNetworks(spec, config)
+        networks.load_state_dict(ckpt.tensors["networks"])
+    else:  # another map's sizes: act zero-shot through the action representations (paper 4.3)
+        try:
+            networks = transfer_networks(ckpt, spec)
+        except TransferError as exc:
             raise UsageError(
-                f"map {map_name} has {key}={getattr(spec, key)} but the checkpoint was trained "
-                f"with {key}={saved[key]}"
-            )
-    networks = RodeNetworks(spec, config)
-    networks.load_state_dict(ckpt.tensors["networks"])
+                f"cannot play the {saved.name} checkpoint on {map_name}: {exc}"
+            ) from None
+        transferred_from = saved.name
     result = evaluate(map_name, networks, config, args.episodes, args.seed)
     out = {
+        "map": map_name,
+        "transferred_from": transferred_from,
         "episodes": args.episodes,
         "battle_won_mean": result["test_battle_won_mean"],
         "return_mean": result["test_return_mean"],
@@ -65,8 +78,9 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(out))
     else:
+        source = f" (transferred from {transferred_from})" if transferred_from else ""
         print(
-            f"{args.episodes} greedy episodes on {map_name}: win rate "
+            f"{args.episodes} greedy episodes on {map_name}{source}: win rate "
             f"{out['battle_won_mean']:.3f}, return {out['return_mean']:.3f}"
         )
     return 0

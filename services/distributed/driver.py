@@ -73,7 +73,7 @@ class DistributedTrainer:
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.metrics_path = self.run_dir / "metrics.jsonl"
-        env = make_env(config.map, 1, config.seed)
+        env = make_env(config.map, 1, config.seed, **config.env_options())
         self.spec = env.spec
         env.close()
         self.tags = {"map": config.map, "run": options.run}

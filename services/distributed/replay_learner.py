@@ -45,7 +45,7 @@ class ReplayLearner:
         if cfg.learner_threads:
             torch.set_num_threads(cfg.learner_threads)
         torch.manual_seed(cfg.seed)
-        env = make_env(cfg.map, 1, cfg.seed)
+        env = make_env(cfg.map, 1, cfg.seed, **cfg.env_options())
         self.spec = env.spec
         env.close()
         self.tags = {"map": cfg.map, "run": run}

@@ -32,7 +32,7 @@ class RolloutWorker:
         self.config = cfg = apply(Config(), config).validate()
         seed = cfg.seed + SEED_STRIDE * (actor_id + 1) + 97 * incarnation
         torch.manual_seed(seed)
-        self.env = make_env(cfg.map, cfg.num_envs, seed)
+        self.env = make_env(cfg.map, cfg.num_envs, seed, **cfg.env_options())
         self.networks = RodeNetworks(self.env.spec, cfg)
         self.actor = Actor(self.env, self.networks, cfg.role_interval, seed, actor_id, incarnation)
         self.learner = learner
@@ -83,7 +83,7 @@ class EvalWorker:
     def __init__(self, config: dict[str, Any], learner: Any, run: str) -> None:
         torch.set_num_threads(1)
         self.config = apply(Config(), config).validate()
-        env = make_env(self.config.map, 1, self.config.seed)
+        env = make_env(self.config.map, 1, self.config.seed, **self.config.env_options())
         self.networks = RodeNetworks(env.spec, self.config)
         env.close()
         self.learner = learner
