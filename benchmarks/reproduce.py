@@ -1,7 +1,7 @@
 """Reproduce the paper on skirmish: a resumable queue of ``rode train`` runs, then the figures.
 
     python benchmarks/reproduce.py list [EXP ...]        # each run: env steps done / budget
-    python benchmarks/reproduce.py run EXP ... [--parallel 2] [--hours 2.5] [--steps N]
+    python benchmarks/reproduce.py run EXP ... [--parallel 2] [--hours H] [--steps N] [--maps M]
     python benchmarks/reproduce.py report EXP ...        # JSON + PNG into benchmarks/results/
 
 ``--root DIR`` (before the verb) keeps runs and registry elsewhere than ``runs/reproduce``.
@@ -40,6 +40,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from rode.analysis import attack_type_ari, moves_attacks_ari  # noqa: E402
 from services.registry import RegistryError, open_registry  # noqa: E402
 
 RUNS = ROOT / "runs" / "reproduce"
@@ -61,6 +62,8 @@ TRANSFER_SETS = (
     "agent_id_input=false",
     "last_action_input=false",
 )
+TRANSFER_TARGETS = ("corridor_2x", "corridor_3x")
+TRANSFER_EPISODES = 32
 # Every queued run checkpoints often enough that a killed process loses little.
 COMMON_SETS = ("checkpoint_interval=50000",)
 
@@ -99,7 +102,8 @@ class Run:
 
 
 def _grid(exp: str, maps: tuple[str, ...], algos: tuple[str, ...], steps: int) -> list[Run]:
-    return [Run(exp, m, a, s, steps) for m in maps for a in algos for s in SEEDS]
+    """Seed-major, so a partial pass has every map and algorithm at seed 0 first."""
+    return [Run(exp, m, a, s, steps) for s in SEEDS for m in maps for a in algos]
 
 
 EXPERIMENTS: dict[str, list[Run]] = {
@@ -135,12 +139,13 @@ def done_steps(root: Path, run: Run) -> int:
     return int(record["metadata"]["env_steps"])
 
 
-def _runs(names: list[str]) -> list[Run]:
-    return [r for n in names or list(EXPERIMENTS) for r in EXPERIMENTS[n]]
+def _runs(names: list[str], maps: list[str] | None = None) -> list[Run]:
+    runs = [r for n in names or list(EXPERIMENTS) for r in EXPERIMENTS[n]]
+    return [r for r in runs if not maps or r.map in maps]
 
 
 def cmd_list(args: argparse.Namespace) -> None:
-    for run in _runs(args.experiments):
+    for run in _runs(args.experiments, args.maps):
         steps = done_steps(args.root, run)
         mark = "done" if steps >= run.steps else ("part" if steps else "todo")
         print(f"{mark}  {steps:>9,d}/{run.steps:>9,d}  {run.name}")
@@ -159,7 +164,8 @@ def _last_progress(log: Path) -> str:
 def cmd_run(args: argparse.Namespace) -> None:
     deadline = time.time() + args.hours * 3600 if args.hours else float("inf")
     root = args.root
-    pending = [r for r in _runs(args.experiments) if done_steps(root, r) < _budget(r, args.steps)]
+    grid = _runs(args.experiments, args.maps)
+    pending = [r for r in grid if done_steps(root, r) < _budget(r, args.steps)]
     print(f"{len(pending)} runs to go; --parallel {args.parallel}", flush=True)
     stopping = False
 
@@ -230,8 +236,64 @@ def cmd_report(args: argparse.Namespace) -> None:
         dirs = [str(r.run_dir(root)) for r in runs]
         subprocess.run([RODE, "plot", *dirs, "--out", str(out)], check=True, cwd=ROOT)
         table = [_summary(root, r) for r in runs]
+        if exp == "transfer":
+            for row, r in zip(table, runs, strict=True):
+                row["zero_shot"] = _transfer(root, r)
         (out / "runs.json").write_text(json.dumps(table, indent=1) + "\n")
-        print(f"wrote {out / 'runs.json'}")
+        (out / "summary.md").write_text(_markdown(table))
+        print(f"wrote {out / 'runs.json'} and {out / 'summary.md'}")
+
+
+def _transfer(root: Path, run: Run) -> dict[str, dict]:
+    """Greedy win rates of the run's latest policy on its map and the larger corridors."""
+    results = {}
+    for target in (run.map, *TRANSFER_TARGETS):
+        cmd = [RODE, "eval", f"{run.name}@latest", "--map", target, "--json"]
+        cmd += ["--episodes", str(TRANSFER_EPISODES), "--registry", registry_url(root)]
+        out = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=ROOT)
+        results[target] = json.loads(out.stdout.strip().splitlines()[-1])
+    return results
+
+
+def _markdown(table: list[dict]) -> str:
+    """The experiment's runs as a markdown table (the README's Results tables)."""
+    extra = [
+        k
+        for k in ("ari_attack_types", "ari_moves_attacks", "role_action_spaces")
+        if any(k in row for row in table)
+    ]
+    head = ["run", "seed", "env steps", "budget", "test win", "wall h", *extra]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in table:
+        win = row["test_win_rate"]
+        cells = [
+            row["run"],
+            row["seed"],
+            f"{row['env_steps']:,d}",
+            f"{row['budget']:,d}",
+            "-" if win is None else f"{win:.3f}",
+            row["wall_hours"],
+        ]
+        cells += [_cell(row.get(k)) for k in extra]
+        lines.append("| " + " | ".join(str(c) for c in cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _cell(value: object) -> str:
+    if value is None:
+        return "-"
+    return f"{value:.3f}" if isinstance(value, float) else str(value)
+
+
+def _spaces_text(spaces: list[list[int]], labels: list[str]) -> str:
+    """Role action spaces by label, repeats counted: {move_n move_e, attack:zergling x24}."""
+    roles = []
+    for space in spaces:
+        counts: dict[str, int] = {}
+        for a in space:
+            counts[labels[a]] = counts.get(labels[a], 0) + 1
+        roles.append(" ".join(k if n == 1 else f"{k} x{n}" for k, n in counts.items()))
+    return "; ".join("{" + r + "}" for r in roles)
 
 
 def _summary(root: Path, run: Run) -> dict[str, object]:
@@ -239,6 +301,17 @@ def _summary(root: Path, run: Run) -> dict[str, object]:
     lines = (run.run_dir(root) / "metrics.jsonl").read_text().splitlines()
     rows = [json.loads(ln) for ln in lines]
     tests = [r for r in rows if r.get("test_battle_won_mean") is not None]
+    fits_path = run.run_dir(root) / "role_fits.jsonl"
+    fit = json.loads(fits_path.read_text().splitlines()[0]) if fits_path.exists() else None
+    at_t_e = {}
+    if fit is not None:
+        z, labels = fit["action_repr"], fit["action_labels"]
+        at_t_e = {
+            "fit_env_steps": fit["env_steps"],
+            "ari_attack_types": attack_type_ari(z, labels),
+            "ari_moves_attacks": moves_attacks_ari(z, labels),
+            "role_action_spaces": _spaces_text(fit["role_action_spaces"], labels),
+        }
     return {
         "run": run.name,
         "map": run.map,
@@ -251,6 +324,7 @@ def _summary(root: Path, run: Run) -> dict[str, object]:
         "test_win_rate": tests[-1]["test_battle_won_mean"] if tests else None,
         "test_return": tests[-1].get("test_return_mean") if tests else None,
         "wall_hours": round(_wall_seconds(rows) / 3600, 2),
+        **at_t_e,
     }
 
 
@@ -270,12 +344,14 @@ def main() -> None:
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("list", help="each run's env steps against its budget")
     p.add_argument("experiments", nargs="*", choices=list(EXPERIMENTS))
+    p.add_argument("--maps", nargs="+", help="only runs on these maps")
     p.set_defaults(func=cmd_list)
     p = sub.add_parser("run", help="run or continue the grid's unfinished runs")
     p.add_argument("experiments", nargs="+", choices=list(EXPERIMENTS))
     p.add_argument("--parallel", type=int, default=2, help="runs at once (one core each)")
     p.add_argument("--hours", type=float, help="stop every run (with a checkpoint) after this")
     p.add_argument("--steps", type=int, help="cap every budget (a first pass)")
+    p.add_argument("--maps", nargs="+", help="only runs on these maps")
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("report", help="figures and tables into benchmarks/results/reproduce")
     p.add_argument("experiments", nargs="*", choices=list(EXPERIMENTS))

@@ -31,7 +31,8 @@ def test_every_grid_run_is_a_valid_config_with_a_unique_name() -> None:
 
 
 def _queue(root: Path, monkeypatch: pytest.MonkeyPatch, **kw: object) -> None:
-    args = {"root": root, "experiments": ["toy"], "parallel": 1, "hours": None, "steps": None}
+    args = {"root": root, "experiments": ["toy"], "parallel": 1, "maps": None}
+    args |= {"hours": None, "steps": None}
     reproduce.cmd_run(argparse.Namespace(**{**args, **kw}))
 
 
@@ -63,3 +64,11 @@ def test_queue_stops_with_a_checkpoint_and_continues(
     assert rows[-1]["env_steps"] == first + 1000
     kept = reproduce.open_registry(reproduce.registry_url(tmp_path)).list(run.name)
     assert len(kept) <= reproduce.KEEP_VERSIONS
+
+    out = tmp_path / "results"
+    reproduce.cmd_report(argparse.Namespace(root=tmp_path, experiments=["toy"], out=out))
+    (row,) = json.loads((out / "toy" / "runs.json").read_text())
+    assert row["env_steps"] == first + 1000 and row["fit_env_steps"] >= 1000
+    assert row["role_action_spaces"].startswith("{")
+    assert run.name in (out / "toy" / "summary.md").read_text()
+    assert (out / "toy" / "learning_curves.png").stat().st_size > 0
