@@ -4,15 +4,18 @@
     python benchmarks/reproduce.py run EXP ... [--parallel 2] [--hours H] [--steps N] [--maps M]
     python benchmarks/reproduce.py report EXP ...        # JSON + PNG into benchmarks/results/
 
-``--root DIR`` (before the verb) keeps runs and registry elsewhere than ``runs/reproduce``.
+``--root DIR`` and ``--registry URL`` (before the verb) put run dirs and checkpoints elsewhere.
 
-Every run is one ``rode train --local`` process with its run dir under
-``runs/reproduce/<exp>/<run>`` and its checkpoints in the file registry
-``runs/reproduce/registry``. The registry is the queue's memory: a run whose latest checkpoint
-has reached its budget is done, any other continues with ``--resume``. At the ``--hours``
-deadline (or on Ctrl-C) the queue sends its children SIGTERM; they save a checkpoint and exit,
-so the same command continues the grid in a later session. ``--steps`` caps every budget for a
-first pass (say 200K); running again without it extends the same runs to the full budget.
+Every run is one ``rode train --local`` process. Its run dir, ``benchmarks/queue/<exp>/<run>``,
+is kept in git (metrics.jsonl, run.json, role_fits.jsonl; logs and PNGs are ignored), and its
+checkpoints go to the file registry ``runs/reproduce/registry``. Sessions end and processes
+with them, so when a run stops short of its budget the queue also writes its latest checkpoint
+to ``<run dir>/resume/``: the queue's memory across machines. A run continues from the
+registry, else from ``resume/``; it is done when it has logged its budget (``resume/`` is
+then deleted). At the ``--hours`` deadline (or on Ctrl-C) the queue sends its children
+SIGTERM once; they save a checkpoint and exit, so the same command continues the grid later.
+``--steps`` caps every budget for a first pass; running again without it extends the same
+runs to the full budget.
 
 Experiments (issue 7; paper sections 4.1-4.3 and appendix D):
   repr        action representations at t_e=50K on 4 maps, 3 seeds (ARI of attack clusters)
@@ -29,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -41,9 +45,11 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from rode.analysis import attack_type_ari, moves_attacks_ari  # noqa: E402
+from rode.checkpoint import read_checkpoint, write_checkpoint  # noqa: E402
 from services.registry import RegistryError, open_registry  # noqa: E402
 
-RUNS = ROOT / "runs" / "reproduce"
+QUEUE = ROOT / "benchmarks" / "queue"
+REGISTRY = f"file://{ROOT / 'runs' / 'reproduce' / 'registry'}"
 RESULTS = ROOT / "benchmarks" / "results" / "reproduce"
 RODE = str(ROOT / ".venv" / "bin" / "rode")
 SEEDS = (0, 1, 2)
@@ -79,6 +85,7 @@ class Run:
     steps: int
     ablation: str = "none"
     sets: tuple[str, ...] = ()
+    keep_checkpoint: bool = False  # keep resume/ once done too (the transfer run is evaluated)
 
     @property
     def name(self) -> str:
@@ -87,18 +94,6 @@ class Run:
             parts.append(self.ablation)
         parts += [s.replace("role_interval=", "c") for s in self.sets if "role_interval" in s]
         return "-".join([*parts, self.map.replace("/", "-"), f"s{self.seed}"])
-
-    def run_dir(self, root: Path) -> Path:
-        return root / self.exp / self.name
-
-    def command(self, root: Path, steps: int, resume: bool) -> list[str]:
-        cmd = [RODE, "train", "--local", "--map", self.map, "--algo", self.algo]
-        cmd += ["--ablation", self.ablation, "--seed", str(self.seed), "--steps", str(steps)]
-        cmd += ["--run-dir", str(self.run_dir(root)), "--name", self.name]
-        cmd += ["--registry", registry_url(root), "--clustering", "inline"]
-        for s in (*COMMON_SETS, *self.sets):
-            cmd += ["--set", s]
-        return cmd + (["--resume", f"{self.name}@latest"] if resume else [])
 
 
 def _grid(exp: str, maps: tuple[str, ...], algos: tuple[str, ...], steps: int) -> list[Run]:
@@ -122,21 +117,71 @@ EXPERIMENTS: dict[str, list[Run]] = {
         for c in (3, 5, 7)
         for s in SEEDS
     ],
-    "transfer": [Run("transfer", "corridor", "rode", 0, 2_000_000, sets=TRANSFER_SETS)],
+    "transfer": [
+        Run("transfer", "corridor", "rode", 0, 2_000_000, sets=TRANSFER_SETS, keep_checkpoint=True)
+    ],
 }
 
 
-def registry_url(root: Path) -> str:
-    return f"file://{root / 'registry'}"
+@dataclass(frozen=True)
+class Queue:
+    """Where runs live: run dirs under ``root`` (kept in git), checkpoints in ``registry``."""
 
+    root: Path
+    registry: str
 
-def done_steps(root: Path, run: Run) -> int:
-    """Env steps of the run's latest checkpoint (0 when it has none)."""
-    try:
-        record = open_registry(registry_url(root)).show(f"{run.name}@latest")
-    except RegistryError:
-        return 0
-    return int(record["metadata"]["env_steps"])
+    def run_dir(self, run: Run) -> Path:
+        return self.root / run.exp / run.name
+
+    def _latest(self, run: Run) -> int | None:
+        try:
+            record = open_registry(self.registry).show(f"{run.name}@latest")
+        except RegistryError:
+            return None
+        return int(record["metadata"]["env_steps"])
+
+    def resume_ref(self, run: Run) -> str | None:
+        """The registry's latest version, else the checkpoint kept in the run dir."""
+        if self._latest(run) is not None:
+            return f"{run.name}@latest"
+        kept = self.run_dir(run) / "resume"
+        return str(kept) if kept.is_dir() else None
+
+    def done_steps(self, run: Run) -> int:
+        """Env steps reached: the latest checkpoint's, or the last logged row's."""
+        steps = [self._latest(run) or 0]
+        kept = self.run_dir(run) / "resume"
+        if kept.is_dir():
+            steps.append(int(read_checkpoint(kept).metadata["env_steps"]))
+        metrics = self.run_dir(run) / "metrics.jsonl"
+        if metrics.exists() and (lines := metrics.read_text().splitlines()):
+            steps.append(int(json.loads(lines[-1])["env_steps"]))
+        return max(steps)
+
+    def command(self, run: Run, steps: int) -> list[str]:
+        cmd = [RODE, "train", "--local", "--map", run.map, "--algo", run.algo]
+        cmd += ["--ablation", run.ablation, "--seed", str(run.seed), "--steps", str(steps)]
+        cmd += ["--run-dir", str(self.run_dir(run)), "--name", run.name]
+        cmd += ["--registry", self.registry, "--clustering", "inline"]
+        for s in (*COMMON_SETS, *run.sets):
+            cmd += ["--set", s]
+        ref = self.resume_ref(run)
+        return cmd + (["--resume", ref] if ref else [])
+
+    def keep_for_later(self, run: Run) -> None:
+        """After a child exits: the latest checkpoint into resume/ unless the run is done."""
+        kept = self.run_dir(run) / "resume"
+        registry = open_registry(self.registry)
+        if self._latest(run) is not None:
+            registry.gc(run.name, KEEP_VERSIONS)
+        if self.done_steps(run) >= run.steps and not run.keep_checkpoint:
+            shutil.rmtree(kept, ignore_errors=True)
+        elif self._latest(run) is not None:
+            fresh = kept.with_name("resume.tmp")
+            shutil.rmtree(fresh, ignore_errors=True)
+            write_checkpoint(fresh, registry.load(f"{run.name}@latest"))
+            shutil.rmtree(kept, ignore_errors=True)
+            fresh.rename(kept)
 
 
 def _runs(names: list[str], maps: list[str] | None = None) -> list[Run]:
@@ -146,7 +191,7 @@ def _runs(names: list[str], maps: list[str] | None = None) -> list[Run]:
 
 def cmd_list(args: argparse.Namespace) -> None:
     for run in _runs(args.experiments, args.maps):
-        steps = done_steps(args.root, run)
+        steps = args.queue.done_steps(run)
         mark = "done" if steps >= run.steps else ("part" if steps else "todo")
         print(f"{mark}  {steps:>9,d}/{run.steps:>9,d}  {run.name}")
 
@@ -163,9 +208,9 @@ def _last_progress(log: Path) -> str:
 
 def cmd_run(args: argparse.Namespace) -> None:
     deadline = time.time() + args.hours * 3600 if args.hours else float("inf")
-    root = args.root
+    queue: Queue = args.queue
     grid = _runs(args.experiments, args.maps)
-    pending = [r for r in grid if done_steps(root, r) < _budget(r, args.steps)]
+    pending = [r for r in grid if queue.done_steps(r) < _budget(r, args.steps)]
     print(f"{len(pending)} runs to go; --parallel {args.parallel}", flush=True)
     stopping = False
 
@@ -175,14 +220,14 @@ def cmd_run(args: argparse.Namespace) -> None:
 
     previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        _drive(root, pending, args, deadline, lambda: stopping)
+        _drive(queue, pending, args, deadline, lambda: stopping)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
 
 
 def _drive(
-    root: Path,
+    queue: Queue,
     pending: list[Run],
     args: argparse.Namespace,
     deadline: float,
@@ -201,21 +246,20 @@ def _drive(
                 told.add(proc)
         while pending and len(active) < args.parallel and not stopping():
             run = pending.pop(0)
-            resume = done_steps(root, run) > 0
-            run.run_dir(root).mkdir(parents=True, exist_ok=True)
-            cmd = run.command(root, _budget(run, args.steps), resume)
-            print(f"start {run.name}{' (resume)' if resume else ''}", flush=True)
-            with (run.run_dir(root) / "train.log").open("a") as log:
+            queue.run_dir(run).mkdir(parents=True, exist_ok=True)
+            cmd = queue.command(run, _budget(run, args.steps))
+            print(f"start {run.name}{' (resume)' if '--resume' in cmd else ''}", flush=True)
+            with (queue.run_dir(run) / "train.log").open("a") as log:
                 active[subprocess.Popen(cmd, stdout=log, stderr=log, env=env, cwd=ROOT)] = run
         time.sleep(2.0)
         for proc in [p for p in active if p.poll() is not None]:
             run = active.pop(proc)
-            open_registry(registry_url(root)).gc(run.name, KEEP_VERSIONS)
-            steps = done_steps(root, run)
+            queue.keep_for_later(run)
+            steps = queue.done_steps(run)
             print(f"exit {proc.returncode} {run.name} at {steps:,d} steps", flush=True)
         if time.time() - last_status > STATUS_SECONDS and active:
             for run in active.values():
-                log = run.run_dir(root) / "train.log"
+                log = queue.run_dir(run) / "train.log"
                 print(f"  {run.name}: {_last_progress(log)}", flush=True)
             last_status = time.time()
 
@@ -226,30 +270,30 @@ def _budget(run: Run, cap: int | None) -> int:
 
 def cmd_report(args: argparse.Namespace) -> None:
     """``rode plot`` per experiment (per map for grids), results into benchmarks/results/."""
-    root = args.root
+    queue: Queue = args.queue
     for exp in args.experiments or list(EXPERIMENTS):
-        runs = [r for r in EXPERIMENTS[exp] if (r.run_dir(root) / "metrics.jsonl").exists()]
+        runs = [r for r in EXPERIMENTS[exp] if (queue.run_dir(r) / "metrics.jsonl").exists()]
         if not runs:
             print(f"{exp}: no runs yet")
             continue
         out = args.out / exp
-        dirs = [str(r.run_dir(root)) for r in runs]
+        dirs = [str(queue.run_dir(r)) for r in runs]
         subprocess.run([RODE, "plot", *dirs, "--out", str(out)], check=True, cwd=ROOT)
-        table = [_summary(root, r) for r in runs]
+        table = [_summary(queue, r) for r in runs]
         if exp == "transfer":
             for row, r in zip(table, runs, strict=True):
-                row["zero_shot"] = _transfer(root, r)
+                row["zero_shot"] = _transfer(queue, r)
         (out / "runs.json").write_text(json.dumps(table, indent=1) + "\n")
         (out / "summary.md").write_text(_markdown(table))
         print(f"wrote {out / 'runs.json'} and {out / 'summary.md'}")
 
 
-def _transfer(root: Path, run: Run) -> dict[str, dict]:
+def _transfer(queue: Queue, run: Run) -> dict[str, dict]:
     """Greedy win rates of the run's latest policy on its map and the larger corridors."""
     results = {}
     for target in (run.map, *TRANSFER_TARGETS):
-        cmd = [RODE, "eval", f"{run.name}@latest", "--map", target, "--json"]
-        cmd += ["--episodes", str(TRANSFER_EPISODES), "--registry", registry_url(root)]
+        cmd = [RODE, "eval", str(queue.resume_ref(run)), "--map", target, "--json"]
+        cmd += ["--episodes", str(TRANSFER_EPISODES), "--registry", queue.registry]
         out = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=ROOT)
         results[target] = json.loads(out.stdout.strip().splitlines()[-1])
     return results
@@ -296,12 +340,12 @@ def _spaces_text(spaces: list[list[int]], labels: list[str]) -> str:
     return "; ".join("{" + r + "}" for r in roles)
 
 
-def _summary(root: Path, run: Run) -> dict[str, object]:
+def _summary(queue: Queue, run: Run) -> dict[str, object]:
     """What a run reached: its budget, steps done, wall time and last test win rate."""
-    lines = (run.run_dir(root) / "metrics.jsonl").read_text().splitlines()
+    lines = (queue.run_dir(run) / "metrics.jsonl").read_text().splitlines()
     rows = [json.loads(ln) for ln in lines]
     tests = [r for r in rows if r.get("test_battle_won_mean") is not None]
-    fits_path = run.run_dir(root) / "role_fits.jsonl"
+    fits_path = queue.run_dir(run) / "role_fits.jsonl"
     fit = json.loads(fits_path.read_text().splitlines()[0]) if fits_path.exists() else None
     at_t_e = {}
     if fit is not None:
@@ -320,7 +364,7 @@ def _summary(root: Path, run: Run) -> dict[str, object]:
         "sets": list(run.sets),
         "seed": run.seed,
         "budget": run.steps,
-        "env_steps": done_steps(root, run),
+        "env_steps": queue.done_steps(run),
         "test_win_rate": tests[-1]["test_battle_won_mean"] if tests else None,
         "test_return": tests[-1].get("test_return_mean") if tests else None,
         "wall_hours": round(_wall_seconds(rows) / 3600, 2),
@@ -340,7 +384,8 @@ def _wall_seconds(rows: list[dict]) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--root", type=Path, default=RUNS, help="run dirs and registry")
+    ap.add_argument("--root", type=Path, default=QUEUE, help="run dirs (kept in git)")
+    ap.add_argument("--registry", default=REGISTRY, help="where checkpoints go")
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("list", help="each run's env steps against its budget")
     p.add_argument("experiments", nargs="*", choices=list(EXPERIMENTS))
@@ -358,6 +403,7 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=RESULTS)
     p.set_defaults(func=cmd_report)
     args = ap.parse_args()
+    args.queue = Queue(args.root, args.registry)
     args.func(args)
 
 

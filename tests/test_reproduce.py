@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import json
 import sys
@@ -30,8 +31,8 @@ def test_every_grid_run_is_a_valid_config_with_a_unique_name() -> None:
         assert config.map == r.map and config.steps == r.steps
 
 
-def _queue(root: Path, monkeypatch: pytest.MonkeyPatch, **kw: object) -> None:
-    args = {"root": root, "experiments": ["toy"], "parallel": 1, "maps": None}
+def _queue(queue: object, **kw: object) -> None:
+    args = {"queue": queue, "experiments": ["toy"], "parallel": 1, "maps": None}
     args |= {"hours": None, "steps": None}
     reproduce.cmd_run(argparse.Namespace(**{**args, **kw}))
 
@@ -48,27 +49,37 @@ def test_queue_stops_with_a_checkpoint_and_continues(
         sets=("clustering_start_steps=1000", "eval_episodes=4", "log_interval=1000"),
     )
     monkeypatch.setitem(reproduce.EXPERIMENTS, "toy", [run])
-    _queue(tmp_path, monkeypatch, hours=25 / 3600)  # stopped by the deadline
-    first = reproduce.done_steps(tmp_path, run)
+    queue = reproduce.Queue(tmp_path / "queue", f"file://{tmp_path}/registry")
+    run_dir = queue.run_dir(run)
+    _queue(queue, hours=25 / 3600)  # stopped by the deadline
+    first = queue.done_steps(run)
     assert 0 < first < run.steps
-    info = json.loads((run.run_dir(tmp_path) / "run.json").read_text())
+    info = json.loads((run_dir / "run.json").read_text())
     assert info["checkpoint"].startswith(run.name + "@")
-    fits = (run.run_dir(tmp_path) / "role_fits.jsonl").read_text().splitlines()
+    fits = (run_dir / "role_fits.jsonl").read_text().splitlines()
     assert json.loads(fits[0])["env_steps"] >= 1000
+    assert (run_dir / "resume").is_dir()  # what a later session resumes from
 
-    _queue(tmp_path, monkeypatch, steps=first + 1000)  # continues where it stopped
-    assert reproduce.done_steps(tmp_path, run) == first + 1000
+    # A later session: the registry is gone, the run dir (kept in git) is not.
+    later = reproduce.Queue(queue.root, f"file://{tmp_path}/registry2")
+    assert later.done_steps(run) == first
+    _queue(later, steps=first + 1000)  # continues where it stopped
+    assert later.done_steps(run) == first + 1000
     log = capsys.readouterr().out
     assert "(resume)" in log and "exit 0" in log
-    rows = [json.loads(x) for x in (run.run_dir(tmp_path) / "metrics.jsonl").open()]
+    rows = [json.loads(x) for x in (run_dir / "metrics.jsonl").open()]
     assert rows[-1]["env_steps"] == first + 1000
-    kept = reproduce.open_registry(reproduce.registry_url(tmp_path)).list(run.name)
-    assert len(kept) <= reproduce.KEEP_VERSIONS
+    assert len(reproduce.open_registry(later.registry).list(run.name)) <= reproduce.KEEP_VERSIONS
+
+    finished = dataclasses.replace(run, steps=first + 1000)  # same name, budget reached
+    later.keep_for_later(finished)
+    assert not (run_dir / "resume").exists()
 
     out = tmp_path / "results"
-    reproduce.cmd_report(argparse.Namespace(root=tmp_path, experiments=["toy"], out=out))
+    reproduce.cmd_report(argparse.Namespace(queue=later, experiments=["toy"], out=out))
     (row,) = json.loads((out / "toy" / "runs.json").read_text())
     assert row["env_steps"] == first + 1000 and row["fit_env_steps"] >= 1000
     assert row["role_action_spaces"].startswith("{")
     assert run.name in (out / "toy" / "summary.md").read_text()
+    assert (out / "toy" / "learning_curves.json").exists()
     assert (out / "toy" / "learning_curves.png").stat().st_size > 0

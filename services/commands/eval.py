@@ -7,9 +7,8 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
-from rode.checkpoint import Checkpoint, CheckpointError, read_checkpoint
+from rode.checkpoint import CheckpointError
 from rode.config import Config, ConfigError, apply
 from rode.envs.registry import UnknownEnvError, make_env
 from rode.local_trainer import evaluate
@@ -17,7 +16,7 @@ from rode.networks import RodeNetworks
 from rode.transfer import TransferError, saved_spec, transfer_networks
 from services.commands.train import DEFAULT_REGISTRY
 from services.errors import UsageError
-from services.registry import RegistryError, open_registry
+from services.registry import RegistryError, load_checkpoint
 
 # Sizes that fix the network shapes; a map that differs in any needs a transfer.
 SIZE_KEYS = ("n_agents", "obs_dim", "state_dim", "n_actions")
@@ -35,17 +34,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def load(ref: str, registry_url: str, artifacts: str | None) -> Checkpoint:
-    if Path(ref).is_dir():
-        return read_checkpoint(ref)
-    return open_registry(registry_url, artifacts).load(ref)
-
-
 def run(args: argparse.Namespace) -> int:
     if args.episodes <= 0:
         raise UsageError(f"--episodes must be positive, got {args.episodes}")
     try:
-        ckpt = load(args.checkpoint, args.registry, args.artifacts)
+        ckpt = load_checkpoint(args.checkpoint, args.registry, args.artifacts)
         config = apply(Config(), ckpt.metadata["config"])
         map_name = args.map or config.map
         env = make_env(map_name, 1, args.seed, **config.env_options())

@@ -37,10 +37,9 @@ from rode.envs.skirmish.render import Frame, snapshot
 from rode.episode_buffer import Episode
 from rode.networks import RodeNetworks
 from rode.plots import plot_action_panels, plot_role_usage_runs, plot_seed_curves
-from services.commands.eval import load
 from services.commands.train import DEFAULT_REGISTRY
 from services.errors import UsageError
-from services.registry import RegistryError
+from services.registry import RegistryError, load_checkpoint
 
 METRIC = "test_battle_won_mean"
 RUN_KEYS = ("map", "algo", "config")
@@ -239,7 +238,7 @@ def render_runs(runs: list[Run], out: Path, registry: str, artifacts: str | None
                 _note(f"{r.path}: {r.info['map']} is not a skirmish map, nothing rendered")
                 continue
             try:
-                ckpt = load(ref, registry, artifacts)
+                ckpt = load_checkpoint(ref, registry, artifacts)
                 config = apply(Config(), ckpt.metadata["config"])
                 networks = RodeNetworks(env.spec, config)
                 networks.load_state_dict(ckpt.tensors["networks"])

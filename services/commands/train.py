@@ -29,7 +29,7 @@ from services.distributed.driver import (
     default_actors,
 )
 from services.errors import UsageError
-from services.registry import RegistryError, open_registry
+from services.registry import RegistryError, load_checkpoint, open_registry
 
 DEFAULT_REGISTRY = "file://runs/registry"
 DEFAULT_MAP = "3m"
@@ -51,7 +51,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--registry", default=DEFAULT_REGISTRY, help="file://PATH or redis://HOST:PORT/DB"
     )
     p.add_argument("--artifacts", help="blob root for a redis registry")
-    p.add_argument("--resume", metavar="REF", help="continue from NAME, NAME@VERSION or NAME@ALIAS")
+    p.add_argument(
+        "--resume",
+        metavar="REF",
+        help="continue from NAME, NAME@VERSION, NAME@ALIAS or a checkpoint directory",
+    )
     p.add_argument(
         "--clustering",
         default="embedded",
@@ -112,7 +116,9 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--actors must be positive, got {args.actors}")
     try:
         registry = open_registry(args.registry, args.artifacts)
-        resume: Checkpoint | None = registry.load(args.resume) if args.resume else None
+        resume: Checkpoint | None = (
+            load_checkpoint(args.resume, args.registry, args.artifacts) if args.resume else None
+        )
         map_name = args.map or (resume.metadata["map"] if resume else DEFAULT_MAP)
         base = resume.metadata["config"] if resume else {}
         config = build_config(

@@ -11,9 +11,10 @@ import re
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
-from rode.checkpoint import Checkpoint, CheckpointError
+from rode.checkpoint import Checkpoint, CheckpointError, read_checkpoint
 from services.registry.artifacts import ArrowArtifacts, LocalArtifacts, open_artifacts
 from services.registry.errors import RefError, RegistryError
 
@@ -257,4 +258,19 @@ def open_registry(url: str, artifacts: str | None = None) -> Registry:
     return Registry(FileIndex(path), open_artifacts(artifacts or path))
 
 
-__all__ = ["Index", "RefError", "Registry", "RegistryError", "open_registry", "parse_ref"]
+def load_checkpoint(ref: str, url: str, artifacts: str | None = None) -> Checkpoint:
+    """A checkpoint directory (``rode.checkpoint`` layout) or a reference into the registry."""
+    if Path(ref).is_dir():
+        return read_checkpoint(ref)
+    return open_registry(url, artifacts).load(ref)
+
+
+__all__ = [
+    "Index",
+    "RefError",
+    "Registry",
+    "RegistryError",
+    "load_checkpoint",
+    "open_registry",
+    "parse_ref",
+]
