@@ -17,7 +17,7 @@ class UnknownEnvError(ValueError):
     """An environment name that no backend knows; the message lists what would work."""
 
 
-def _skirmish_map_name(name: str) -> str | None:
+def skirmish_map_name(name: str) -> str | None:
     from rode.envs import skirmish
 
     if name.startswith("skirmish/") and name.endswith("-v0"):
@@ -29,7 +29,7 @@ def make_env(name: str, num_envs: int, seed: int, **options: Any) -> BatchedEnv:
     """Build ``num_envs`` environments of ``name``, seeded from ``seed``."""
     from rode.envs import toy
 
-    map_name = _skirmish_map_name(name)
+    map_name = skirmish_map_name(name)
     if map_name is not None:
         from rode.envs import skirmish
 
@@ -66,7 +66,7 @@ def map_preset(name: str) -> dict[str, Any]:
 
     if name in toy.TASKS:
         return dict(toy.TASKS[name].preset)
-    map_name = _skirmish_map_name(name)
+    map_name = skirmish_map_name(name)
     if map_name is not None:
         from rode.envs import skirmish
 

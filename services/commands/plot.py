@@ -31,7 +31,7 @@ from rode.analysis import (
 )
 from rode.checkpoint import CheckpointError
 from rode.config import Config, ConfigError, apply
-from rode.envs.registry import UnknownEnvError, make_env
+from rode.envs.registry import UnknownEnvError, make_env, skirmish_map_name
 from rode.envs.skirmish import SkirmishBatchedEnv, render_episode
 from rode.envs.skirmish.render import Frame, snapshot
 from rode.episode_buffer import Episode
@@ -228,21 +228,21 @@ def render_runs(runs: list[Run], out: Path, registry: str, artifacts: str | None
         ref = r.info.get("checkpoint")
         if r.info["algo"] != "rode" or not ref:
             continue
+        if skirmish_map_name(r.info["map"]) is None:
+            _note(f"{r.path}: {r.info['map']} is not a skirmish map, nothing rendered")
+            continue
         seed = int(r.info.get("seed", 0))
         try:
-            env = make_env(r.info["map"], 1, seed)
-        except UnknownEnvError as exc:
-            raise UsageError(f"{r.path}: {exc}") from None
+            ckpt = load_checkpoint(ref, registry, artifacts)
+            config = apply(Config(), ckpt.metadata["config"])
+            env = make_env(r.info["map"], 1, seed, **config.env_options())
+        except (CheckpointError, RegistryError, ConfigError, UnknownEnvError) as exc:
+            raise UsageError(f"{r.path}: checkpoint {ref}: {exc}") from None
         try:
-            if not isinstance(env, SkirmishBatchedEnv):
-                _note(f"{r.path}: {r.info['map']} is not a skirmish map, nothing rendered")
-                continue
+            networks = RodeNetworks(env.spec, config)
             try:
-                ckpt = load_checkpoint(ref, registry, artifacts)
-                config = apply(Config(), ckpt.metadata["config"])
-                networks = RodeNetworks(env.spec, config)
                 networks.load_state_dict(ckpt.tensors["networks"])
-            except (CheckpointError, RegistryError, ConfigError, RuntimeError) as exc:
+            except RuntimeError as exc:
                 raise UsageError(f"{r.path}: checkpoint {ref}: {exc}") from None
             frames, episode = play_episode(env, networks, config.role_interval, seed)
         finally:
