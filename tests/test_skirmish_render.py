@@ -25,6 +25,8 @@ def test_render_episode_png_and_gif(tmp_path: Path) -> None:
     assert len(out["pngs"]) == 5 and all(Path(p).stat().st_size > 0 for p in out["pngs"])
     gif = Image.open(out["gif"])
     assert gif.n_frames == 5
+    strip, frame = Image.open(out["filmstrip"]), Image.open(out["pngs"][0])
+    assert strip.size == (5 * frame.size[0], frame.size[1])  # 5 frames < STRIP_FRAMES: all
 
 
 def test_roles_change_ally_colours() -> None:

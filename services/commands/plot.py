@@ -251,6 +251,7 @@ def render_runs(runs: list[Run], out: Path, registry: str, artifacts: str | None
         written = render_episode(frames, folder, roles=list(episode.roles))
         print(f"{folder}/frame_*.png ({len(written['pngs'])} frames)")
         print(written["gif"])
+        print(written["filmstrip"])
         _write_json(
             folder / "episode.json",
             {

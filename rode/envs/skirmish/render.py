@@ -15,6 +15,7 @@ import numpy as np
 from rode.envs.skirmish.terrain import MAP_SIZE, walkable_grid
 
 ENEMY_COLOUR = "#7f7f7f"
+STRIP_FRAMES = 6
 ALLY_COLOUR = "#1f77b4"
 ROLE_COLOURS = (
     "#d62728",
@@ -110,7 +111,9 @@ def render_episode(
     roles: list[np.ndarray] | None = None,
     fps: int = 4,
 ) -> dict[str, Any]:
-    """Write ``frame_XXX.png`` for every frame and ``episode.gif`` into directory ``path``.
+    """Write ``frame_XXX.png`` for every frame, ``episode.gif`` and ``filmstrip.png`` (up to
+    STRIP_FRAMES evenly spaced frames side by side, like the paper's appendix B figure) into
+    directory ``path``.
 
     ``roles[t][i]`` is the role ally i holds at frame t (colours allies by role when given).
     Returns the paths written.
@@ -123,7 +126,7 @@ def render_episode(
         raise ValueError(f"roles has {len(roles)} entries for {len(frames)} frames")
     out = Path(path)
     out.mkdir(parents=True, exist_ok=True)
-    pngs, images = [], []
+    pngs, images, rgb = [], [], []
     for t, frame in enumerate(frames):
         r = None if roles is None else np.asarray(roles[t])
         title = f"t={frame.step}" + ("" if r is None else " (colour = role)")
@@ -131,7 +134,11 @@ def render_episode(
         p = out / f"frame_{t:03d}.png"
         Image.fromarray(img).save(p)
         pngs.append(p)
+        rgb.append(img)
         images.append(Image.fromarray(img).convert("P", palette=Image.Palette.ADAPTIVE))
     gif = out / "episode.gif"
     images[0].save(gif, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-    return {"pngs": [str(p) for p in pngs], "gif": str(gif)}
+    picks = np.unique(np.linspace(0, len(rgb) - 1, min(STRIP_FRAMES, len(rgb))).round().astype(int))
+    strip = out / "filmstrip.png"
+    Image.fromarray(np.concatenate([rgb[i] for i in picks], axis=1)).save(strip)
+    return {"pngs": [str(p) for p in pngs], "gif": str(gif), "filmstrip": str(strip)}
