@@ -45,7 +45,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from rode.analysis import attack_type_ari, moves_attacks_ari  # noqa: E402
-from rode.checkpoint import read_checkpoint, write_checkpoint  # noqa: E402
+from rode.checkpoint import read_metadata, write_checkpoint  # noqa: E402
 from services.registry import RegistryError, open_registry  # noqa: E402
 
 QUEUE = ROOT / "benchmarks" / "queue"
@@ -152,7 +152,7 @@ class Queue:
         steps = [self._latest(run) or 0]
         kept = self.run_dir(run) / "resume"
         if kept.is_dir():
-            steps.append(int(read_checkpoint(kept).metadata["env_steps"]))
+            steps.append(int(read_metadata(kept)["env_steps"]))
         metrics = self.run_dir(run) / "metrics.jsonl"
         if metrics.exists() and (lines := metrics.read_text().splitlines()):
             steps.append(int(json.loads(lines[-1])["env_steps"]))
@@ -172,11 +172,12 @@ class Queue:
         """After a child exits: the latest checkpoint into resume/ unless the run is done."""
         kept = self.run_dir(run) / "resume"
         registry = open_registry(self.registry)
-        if self._latest(run) is not None:
+        saved = self._latest(run) is not None
+        if saved:
             registry.gc(run.name, KEEP_VERSIONS)
         if self.done_steps(run) >= run.steps and not run.keep_checkpoint:
             shutil.rmtree(kept, ignore_errors=True)
-        elif self._latest(run) is not None:
+        elif saved:
             fresh = kept.with_name("resume.tmp")
             shutil.rmtree(fresh, ignore_errors=True)
             write_checkpoint(fresh, registry.load(f"{run.name}@latest"))

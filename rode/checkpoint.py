@@ -111,6 +111,11 @@ def verify_checkpoint(path: str | Path) -> list[str]:
     return problems
 
 
+def read_metadata(path: str | Path) -> dict[str, Any]:
+    """A checkpoint's metadata without loading (or verifying) its blobs: cheap status checks."""
+    return _manifest(Path(path))["metadata"]
+
+
 def read_checkpoint(path: str | Path) -> Checkpoint:
     path = Path(path)
     problems = verify_checkpoint(path)

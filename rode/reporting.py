@@ -65,13 +65,19 @@ def say(row: dict[str, Any], total_steps: int) -> None:
     print(progress_line(row, total_steps), file=sys.stderr, flush=True)
 
 
-def rotate_metrics(run_dir: Path) -> Path | None:
-    """A fresh run in a used run dir keeps the old metrics.jsonl under a timestamped name."""
-    path = run_dir / "metrics.jsonl"
-    if not path.exists():
-        return None
-    kept = path.with_name(f"metrics.{time.strftime('%Y%m%d-%H%M%S')}.jsonl")
-    path.rename(kept)
+RUN_FILES = ("metrics.jsonl", "role_fits.jsonl", "run.json")
+
+
+def rotate_run_files(run_dir: Path) -> list[Path]:
+    """A fresh run in a used run dir keeps the old run's files under timestamped names, so
+    neither its rows nor its role fits or checkpoint reference mix into the new run's."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    kept = []
+    for name in RUN_FILES:
+        path = run_dir / name
+        if path.exists():
+            stem, suffix = name.split(".")
+            kept.append(path.rename(path.with_name(f"{stem}.{stamp}.{suffix}")))
     return kept
 
 

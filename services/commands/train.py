@@ -20,7 +20,7 @@ from rode.checkpoint import Checkpoint, CheckpointError
 from rode.config import ABLATIONS, ALGOS, Config, ConfigError, build_config, parse_sets
 from rode.envs.registry import UnknownEnvError, map_preset
 from rode.local_trainer import LocalTrainer
-from rode.reporting import rotate_metrics
+from rode.reporting import rotate_run_files
 from rode.role_action_spaces import Clusterer, LocalClusterer
 from services.distributed.driver import (
     DistributedOptions,
@@ -138,8 +138,8 @@ def run(args: argparse.Namespace) -> int:
         version = registry.save(name, ckpt, test_win_rate=ckpt.metadata.get("test_battle_won_mean"))
         return f"{name}@{version}"
 
-    if resume is None and (kept := rotate_metrics(run_dir)) is not None:
-        print(f"a previous run's metrics were moved to {kept}", file=sys.stderr)
+    if resume is None and (kept := rotate_run_files(run_dir)):
+        print(f"a previous run's files were moved to {', '.join(map(str, kept))}", file=sys.stderr)
     address, server = _clustering_address(args.clustering)
     try:
         if args.local:
