@@ -3,6 +3,12 @@
 Actions with similar effects get similar representations z_a, so clustering {z_a} factors the
 action space. A cluster of a single action is an outlier and joins every other cluster, so no
 role is left with one action. Unlike the authors' code nothing here knows SMAC's action indices.
+
+Outliers do not use up the role budget k (a deliberate difference from a literal reading of the
+paper): every move direction has its own effect, so plain k-means with k = 3 or 5 often spends
+all but one cluster on single moves and the outlier rule leaves one role with every action
+(measured on MMM2 and 5m_vs_6m). k-means is therefore rerun with k+1, k+2, ... clusters until k
+of them hold more than one action; the smallest such count wins, or the one with the most.
 """
 
 from __future__ import annotations
@@ -47,6 +53,24 @@ def _choose_k(z: np.ndarray, seed: int, k_max: int = 8) -> int:
         if score > best_score + 1e-9:
             best_k, best_score = k, score
     return best_k
+
+
+def _multi_action_clusters(labels: np.ndarray) -> int:
+    return int((np.bincount(labels) > 1).sum())
+
+
+def _kmeans_roles(z: np.ndarray, k: int, seed: int) -> tuple[np.ndarray, float]:
+    """k-means labels with k multi-action clusters (or as many as any count up to n-1 gives)."""
+    labels, _, inertia = _kmeans(z, k, seed)
+    best = (_multi_action_clusters(labels), labels, inertia)
+    for clusters in range(k + 1, len(z)):
+        if best[0] == k:
+            break
+        labels, _, inertia = _kmeans(z, clusters, seed)
+        multi = _multi_action_clusters(labels)
+        if best[0] < multi <= k:
+            best = (multi, labels, inertia)
+    return best[1], best[2]
 
 
 def spaces_from_labels(labels: np.ndarray) -> list[list[int]]:
@@ -95,13 +119,14 @@ def fit_role_action_spaces(
     if k > len(z):
         raise ValueError(f"k={k} is larger than the number of actions ({len(z)})")
     k = k or _choose_k(z, seed)
-    raw, _, inertia = _kmeans(z, k, seed)
-    sizes = np.bincount(raw, minlength=k)
-    kept = [c for c in range(k) if sizes[c] > 1]
+    raw, inertia = _kmeans_roles(z, k, seed)
+    clusters = int(raw.max()) + 1
+    sizes = np.bincount(raw, minlength=clusters)
+    kept = [c for c in range(clusters) if sizes[c] > 1]
     roles = spaces_from_labels(raw)
     order = match_to_previous(roles, previous or [])
     new_id = {kept[i]: j for j, i in enumerate(order) if i < len(kept)}
-    for c in range(k):
+    for c in range(clusters):
         new_id.setdefault(c, len(new_id))
     labels = np.array([new_id[c] for c in raw], dtype=np.int64)
     return RoleFit([roles[i] for i in order], labels, _silhouette(z, raw), inertia)

@@ -102,3 +102,16 @@ def test_bad_inputs_are_refused() -> None:
     bad[1, 0] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         fit_role_action_spaces(bad, 2, seed=0)
+
+
+def test_outliers_do_not_use_up_the_role_budget() -> None:
+    # Three groups plus two far-away single actions (like lone move directions): k-means with
+    # k=3 alone spends two clusters on the singles and leaves one role with every action.
+    z = grouped([[0, 1, 2], [3, 4, 5], [6, 7, 8]], noise=0.05, seed=1)
+    z = np.vstack([z, np.full((1, 6), 60.0), np.full((1, 6), -60.0)])
+    fit = fit_role_action_spaces(z, 3, seed=0)
+    outliers = {9, 10}
+    assert as_sets(fit.roles) == {
+        frozenset(g) | outliers for g in ([0, 1, 2], [3, 4, 5], [6, 7, 8])
+    }
+    assert set(fit.labels[[9, 10]].tolist()) == {3, 4}  # outliers get ids after the roles
