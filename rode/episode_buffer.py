@@ -8,16 +8,32 @@ bytes for all-zero observation rows (dead agents), so 5,000 long 27-agent episod
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 
+@dataclass(kw_only=True)
 class _EpisodeSummary:
-    """What both forms of an episode report, whatever arrays they hold."""
+    """What both forms of an episode carry besides their arrays, and what they report."""
 
-    reward: np.ndarray
+    terminated: bool
+    battle_won: bool
+    # Provenance, so a distributed learner can drop duplicates and measure policy lag.
+    actor_id: int = 0
+    incarnation: int = 0
+    seq: int = 0
+    policy_version: int = 0
+    slot: int = 0  # which of the actor's B envs produced it
+
+    if TYPE_CHECKING:
+        reward: np.ndarray  # declared by each form; not a field here
+
+    def summary_fields(self) -> dict[str, Any]:
+        """The fields above, to carry over when converting between the two forms."""
+        return {f.name: getattr(self, f.name) for f in fields(_EpisodeSummary)}
 
     @property
     def length(self) -> int:
@@ -43,14 +59,6 @@ class Episode(_EpisodeSummary):
     actions: np.ndarray  # [T, n] int64
     roles: np.ndarray  # [T+1, n] int64; roles[T] repeats roles[T-1]
     reward: np.ndarray  # [T] float32
-    terminated: bool
-    battle_won: bool
-    # Provenance, so a distributed learner can drop duplicates and measure policy lag.
-    actor_id: int = 0
-    incarnation: int = 0
-    seq: int = 0
-    policy_version: int = 0
-    slot: int = 0  # which of the actor's B envs produced it
 
     def compacted(self) -> Episode:
         """Observations and states in float16 (they are normalised features; 3 significant
@@ -80,11 +88,8 @@ class Episode(_EpisodeSummary):
             reward=c.reward,
             n_agents=n,
             n_actions=a,
-            **{f: getattr(self, f) for f in _META},
+            **self.summary_fields(),
         )
-
-
-_META = ("terminated", "battle_won", "actor_id", "incarnation", "seq", "policy_version", "slot")
 
 
 def _unpack(bits: np.ndarray, count: int) -> np.ndarray:
@@ -105,13 +110,6 @@ class PackedEpisode(_EpisodeSummary):
     reward: np.ndarray  # [T] float32
     n_agents: int
     n_actions: int
-    terminated: bool
-    battle_won: bool
-    actor_id: int = 0
-    incarnation: int = 0
-    seq: int = 0
-    policy_version: int = 0
-    slot: int = 0
 
     def unpacked(self) -> Episode:
         """The ``Episode.compacted()`` arrays again, bit for bit."""
@@ -126,7 +124,7 @@ class PackedEpisode(_EpisodeSummary):
             actions=self.actions,
             roles=self.roles,
             reward=self.reward,
-            **{f: getattr(self, f) for f in _META},
+            **self.summary_fields(),
         )
 
 
