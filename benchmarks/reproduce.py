@@ -41,11 +41,14 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from rode.analysis import attack_type_ari, moves_attacks_ari  # noqa: E402
 from rode.checkpoint import read_metadata, write_checkpoint  # noqa: E402
+from rode.role_action_spaces import fit_role_action_spaces  # noqa: E402
 from services.registry import RegistryError, open_registry  # noqa: E402
 
 QUEUE = ROOT / "benchmarks" / "queue"
@@ -101,22 +104,22 @@ def _grid(exp: str, maps: tuple[str, ...], algos: tuple[str, ...], steps: int) -
     return [Run(exp, m, a, s, steps) for s in SEEDS for m in maps for a in algos]
 
 
+def _rode(map_name: str, seed: int, ablation: str = "none", interval: int = 5) -> Run:
+    """RODE at 1M steps; the default variant is the benchmark's own run (grids share it)."""
+    exp = "interval" if interval != 5 else "ablation" if ablation != "none" else "benchmark"
+    sets = (f"role_interval={interval}",) if interval != 5 else ()
+    return Run(exp, map_name, "rode", seed, 1_000_000, ablation=ablation, sets=sets)
+
+
 EXPERIMENTS: dict[str, list[Run]] = {
     "repr": _grid("repr", REPR_MAPS, ("rode",), 50_000),
     "benchmark": _grid("benchmark", HARD + SUPER_HARD, ("rode", "qmix"), 1_000_000),
     "vdn": _grid("vdn", HARD + SUPER_HARD, ("vdn",), 1_000_000),
     "easy": _grid("easy", EASY, ("rode", "qmix", "vdn"), 1_000_000),
     "ablation": [
-        Run("ablation", m, "rode", s, 1_000_000, ablation=a)
-        for m in ABLATION_MAPS
-        for a in ABLATIONS
-        for s in SEEDS
+        _rode(m, s, ablation=a) for s in SEEDS for m in ABLATION_MAPS for a in ("none", *ABLATIONS)
     ],
-    "interval": [
-        Run("interval", "3s_vs_5z", "rode", s, 1_000_000, sets=(f"role_interval={c}",))
-        for c in (3, 5, 7)
-        for s in SEEDS
-    ],
+    "interval": [_rode("3s_vs_5z", s, interval=c) for s in SEEDS for c in (3, 5, 7)],
     "transfer": [
         Run("transfer", "corridor", "rode", 0, 2_000_000, sets=TRANSFER_SETS, keep_checkpoint=True)
     ],
@@ -186,8 +189,9 @@ class Queue:
 
 
 def _runs(names: list[str], maps: list[str] | None = None) -> list[Run]:
+    """The named grids' runs in order, each once (grids share their baseline runs)."""
     runs = [r for n in names or list(EXPERIMENTS) for r in EXPERIMENTS[n]]
-    return [r for r in runs if not maps or r.map in maps]
+    return [r for r in dict.fromkeys(runs) if not maps or r.map in maps]
 
 
 def cmd_list(args: argparse.Namespace) -> None:
@@ -304,7 +308,12 @@ def _markdown(table: list[dict]) -> str:
     """The experiment's runs as a markdown table (the README's Results tables)."""
     extra = [
         k
-        for k in ("ari_attack_types", "ari_moves_attacks", "role_action_spaces")
+        for k in (
+            "ari_attack_types",
+            "ari_moves_attacks",
+            "role_action_spaces",
+            "role_action_spaces_current_rule",
+        )
         if any(k in row for row in table)
     ]
     head = ["run", "seed", "env steps", "budget", "test win", "wall h", *extra]
@@ -357,6 +366,10 @@ def _summary(queue: Queue, run: Run) -> dict[str, object]:
             "ari_moves_attacks": moves_attacks_ari(z, labels),
             "role_action_spaces": _spaces_text(fit["role_action_spaces"], labels),
         }
+        if run.ablation in ("none", "no_repr"):  # k-means spaces; fits before 796b364 differ
+            config = json.loads((queue.run_dir(run) / "run.json").read_text())["config"]
+            current = fit_role_action_spaces(np.array(z), config["n_roles"], config["seed"])
+            at_t_e["role_action_spaces_current_rule"] = _spaces_text(current.roles, labels)
     return {
         "run": run.name,
         "map": run.map,

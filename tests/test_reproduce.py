@@ -22,13 +22,22 @@ _spec.loader.exec_module(reproduce)
 
 
 def test_every_grid_run_is_a_valid_config_with_a_unique_name() -> None:
-    runs = [r for grid in reproduce.EXPERIMENTS.values() for r in grid]
+    runs = {r for grid in reproduce.EXPERIMENTS.values() for r in grid}
     assert len({r.name for r in runs}) == len(runs)
     for r in runs:
         sets = dict(parse_sets([*reproduce.COMMON_SETS, *r.sets]))
         overrides = {"algo": r.algo, "ablation": r.ablation, "seed": r.seed, "steps": r.steps}
         config = build_config(r.map, map_preset(r.map), None, {**sets, **overrides})
         assert config.map == r.map and config.steps == r.steps
+
+
+def test_grids_share_the_benchmark_rode_runs_as_their_baseline() -> None:
+    benchmark = set(reproduce.EXPERIMENTS["benchmark"])
+    c5 = [r for r in reproduce.EXPERIMENTS["interval"] if r.exp == "benchmark"]
+    baseline = [r for r in reproduce.EXPERIMENTS["ablation"] if r.ablation == "none"]
+    assert len(c5) == 3 and len(baseline) == 6 and set(c5 + baseline) <= benchmark
+    both = reproduce._runs(["benchmark", "interval"])
+    assert len(both) == len(set(both)) == len(benchmark) + 6  # c=3 and c=7 runs only added
 
 
 def _queue(queue: object, **kw: object) -> None:
@@ -51,7 +60,13 @@ def test_queue_stops_with_a_checkpoint_and_continues(
     monkeypatch.setitem(reproduce.EXPERIMENTS, "toy", [run])
     queue = reproduce.Queue(tmp_path / "queue", f"file://{tmp_path}/registry")
     run_dir = queue.run_dir(run)
-    _queue(queue, hours=25 / 3600)  # stopped by the deadline
+    metrics = run_dir / "metrics.jsonl"
+
+    def logged_twice() -> bool:  # stop once the run is under way, however loaded the machine
+        return metrics.exists() and len(metrics.read_text().splitlines()) >= 2
+
+    args = argparse.Namespace(parallel=1, steps=None)
+    reproduce._drive(queue, [run], args, deadline=float("inf"), stopping=logged_twice)
     first = queue.done_steps(run)
     assert 0 < first < run.steps
     info = json.loads((run_dir / "run.json").read_text())
