@@ -207,6 +207,20 @@ def test_single_run_defaults_out_to_it_and_fit_last(
     assert len(capsys.readouterr().out.splitlines()) == 6
 
 
+def test_label_option_splits_runs_into_their_own_curve(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    new = [write_run(tmp_path / "new", run_info(f"n{s}", seed=s), [0, 10], [0, 1]) for s in (0, 1)]
+    old = write_run(tmp_path / "old", run_info("o0"), [0, 10], [0.0, 0.2])
+    out = tmp_path / "figs"
+    argv = ["plot", *map(str, [*new, old]), "--out", str(out), "--label", f"{old.parent}=old rule"]
+    assert main(argv) == 0
+    curves = json.loads((out / "learning_curves.json").read_text())["maps"]["2s3z"]
+    assert curves["rode"]["runs"] == ["n0", "n1"] and curves["old rule"]["runs"] == ["o0"]
+    assert main(["plot", str(old), "--out", str(out), "--label", "no-equals-sign"]) == 2
+    assert "--label 'no-equals-sign': expected DIR=NAME" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     ("make", "why"),
     [

@@ -76,6 +76,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="also play one greedy episode per RODE checkpoint and write frames and a GIF",
     )
+    p.add_argument(
+        "--label",
+        action="append",
+        default=[],
+        metavar="DIR=NAME",
+        help="curve label for the runs under DIR (repeatable), e.g. to compare code versions; "
+        "default: the algorithm, ablation and role interval",
+    )
     p.add_argument("--registry", default=DEFAULT_REGISTRY, help="where the checkpoints are")
     p.add_argument("--artifacts", help="blob store of a Redis registry")
     p.set_defaults(func=run)
@@ -115,10 +123,30 @@ def load_run(path: Path) -> Run:
     return Run(path, info, _read_jsonl(path / "metrics.jsonl"), fits)
 
 
-def learning_curves(runs: list[Run]) -> dict[str, dict[str, dict[str, Any]]]:
+def parse_labels(items: list[str]) -> list[tuple[Path, str]]:
+    """``--label DIR=NAME`` options, or UsageError naming the malformed one."""
+    out = []
+    for item in items:
+        where, sep, name = item.partition("=")
+        if not sep or not where or not name:
+            raise UsageError(f"--label {item!r}: expected DIR=NAME")
+        out.append((Path(where).resolve(), name))
+    return out
+
+
+def run_labels(runs: list[Run], overrides: list[tuple[Path, str]]) -> list[str]:
+    """Each run's curve label: the first ``--label`` whose DIR holds it, else the default."""
+    labels = curve_labels([r.info for r in runs])
+    for i, r in enumerate(runs):
+        path = r.path.resolve()
+        labels[i] = next((n for d, n in overrides if path.is_relative_to(d)), labels[i])
+    return labels
+
+
+def learning_curves(runs: list[Run], labels: list[str]) -> dict[str, dict[str, dict[str, Any]]]:
     """Per map and curve label: the seeds' median test win rate and 25-75% band."""
     groups: dict[str, dict[str, list[Run]]] = defaultdict(lambda: defaultdict(list))
-    for r, label in zip(runs, curve_labels([r.info for r in runs]), strict=True):
+    for r, label in zip(runs, labels, strict=True):
         groups[r.info["map"]][label].append(r)
     out: dict[str, dict[str, dict[str, Any]]] = {}
     for map_name, by_label in groups.items():
@@ -269,10 +297,11 @@ def render_runs(runs: list[Run], out: Path, registry: str, artifacts: str | None
 
 def run(args: argparse.Namespace) -> int:
     runs = [load_run(Path(p)) for p in args.run_dirs]
+    labels = run_labels(runs, parse_labels(args.label))
     out = Path(args.out) if args.out else runs[0].path if len(runs) == 1 else Path("runs/plots")
     out.mkdir(parents=True, exist_ok=True)
 
-    curves = learning_curves(runs)
+    curves = learning_curves(runs, labels)
     if curves:
         plot_seed_curves(curves, out / "learning_curves.png")
         print(out / "learning_curves.png")
