@@ -25,6 +25,7 @@ Experiments (issue 7; paper sections 4.1-4.3 and appendix D):
   ablation    full/random spaces, no action representations, both; two super-hard maps
   interval    role interval c in {3, 5, 7} on 3s_vs_5z
   transfer    RODE on corridor with fixed-size observations, for zero-shot corridor_2x/3x
+  outliers    RODE with outlier_rule=grow_k against the paper's rule, 5m_vs_6m and 3s5z_vs_3s6z
 """
 
 from __future__ import annotations
@@ -65,6 +66,8 @@ EASY = ("2s3z", "3s5z")
 REPR_MAPS = ("corridor", "3s5z_vs_3s6z", "MMM2", "2c_vs_64zg")
 ABLATION_MAPS = ("3s5z_vs_3s6z", "corridor")  # where the paper's RODE leads most
 ABLATIONS = ("full_spaces", "random_spaces", "no_repr", "full_no_repr")
+OUTLIER_MAPS = ("5m_vs_6m", "3s5z_vs_3s6z")  # one role vs three; attack types merged vs split
+GROW_K = ("outlier_rule=grow_k",)
 TRANSFER_SETS = (
     "obs_allies=5",
     "obs_enemies=24",
@@ -120,6 +123,12 @@ EXPERIMENTS: dict[str, list[Run]] = {
         _rode(m, s, ablation=a) for s in SEEDS for m in ABLATION_MAPS for a in ("none", *ABLATIONS)
     ],
     "interval": [_rode("3s_vs_5z", s, interval=c) for s in SEEDS for c in (3, 5, 7)],
+    "outliers": [
+        run
+        for s in SEEDS
+        for m in OUTLIER_MAPS
+        for run in (_rode(m, s), Run("outliers", m, "rode", s, 1_000_000, sets=GROW_K))
+    ],
     "transfer": [
         Run("transfer", "corridor", "rode", 0, 2_000_000, sets=TRANSFER_SETS, keep_checkpoint=True)
     ],
@@ -312,7 +321,7 @@ def _markdown(table: list[dict]) -> str:
             "ari_attack_types",
             "ari_moves_attacks",
             "role_action_spaces",
-            "role_action_spaces_current_rule",
+            "role_action_spaces_grow_k",
         )
         if any(k in row for row in table)
     ]
@@ -366,10 +375,12 @@ def _summary(queue: Queue, run: Run) -> dict[str, object]:
             "ari_moves_attacks": moves_attacks_ari(z, labels),
             "role_action_spaces": _spaces_text(fit["role_action_spaces"], labels),
         }
-        if run.ablation in ("none", "no_repr"):  # k-means spaces; fits before 796b364 differ
-            config = json.loads((queue.run_dir(run) / "run.json").read_text())["config"]
-            current = fit_role_action_spaces(np.array(z), config["n_roles"], config["seed"])
-            at_t_e["role_action_spaces_current_rule"] = _spaces_text(current.roles, labels)
+        config = json.loads((queue.run_dir(run) / "run.json").read_text())["config"]
+        if run.ablation in ("none", "no_repr") and config.get("outlier_rule") != "grow_k":
+            # What the other outlier rule makes of the same z (the outliers experiment).
+            k, seed = config["n_roles"], config["seed"]
+            grown = fit_role_action_spaces(np.array(z), k, seed, outlier_rule="grow_k")
+            at_t_e["role_action_spaces_grow_k"] = _spaces_text(grown.roles, labels)
     return {
         "run": run.name,
         "map": run.map,

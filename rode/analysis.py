@@ -113,8 +113,9 @@ def role_shares(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
 
 def curve_labels(runs: Sequence[dict[str, Any]]) -> list[str]:
     """The curve each run (a run.json dict) belongs to within its map: the algorithm, plus
-    the ablation when there is one, plus ``c=<role_interval>`` when the role-based runs of
-    that map use different intervals (QMIX and VDN have no roles, so no c)."""
+    the ablation when there is one, the outlier rule when it is not the paper's, and
+    ``c=<role_interval>`` when the role-based runs of that map use different intervals
+    (QMIX and VDN have no roles, so no c)."""
     intervals: dict[str, set[int]] = defaultdict(set)
     for run in runs:
         if run["algo"] == "rode":
@@ -124,6 +125,8 @@ def curve_labels(runs: Sequence[dict[str, Any]]) -> list[str]:
         label = run["algo"]
         if run.get("ablation", "none") != "none":
             label += f"/{run['ablation']}"
+        if run["algo"] == "rode" and run["config"].get("outlier_rule", "paper") != "paper":
+            label += f" {run['config']['outlier_rule']}"
         if run["algo"] == "rode" and len(intervals[run["map"]]) > 1:
             label += f" c={run['config']['role_interval']}"
         labels.append(label)

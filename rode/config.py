@@ -18,7 +18,15 @@ import yaml
 ALGOS = ("rode", "qmix", "vdn")
 ABLATIONS = ("none", "full_spaces", "random_spaces", "no_repr", "full_no_repr", "fc_selector")
 ROLE_RETURNS = ("paper", "smdp")
-CHOICES = {"algo": ALGOS, "ablation": ABLATIONS, "role_return": ROLE_RETURNS}
+# "paper": k-means with k clusters, singletons join every other cluster. "grow_k": singletons
+# do not count toward k (see rode/role_action_spaces.py).
+OUTLIER_RULES = ("paper", "grow_k")
+CHOICES = {
+    "algo": ALGOS,
+    "ablation": ABLATIONS,
+    "role_return": ROLE_RETURNS,
+    "outlier_rule": OUTLIER_RULES,
+}
 # Config keys passed to ``make_env``; only skirmish maps understand them.
 ENV_OPTION_KEYS = ("obs_allies", "obs_enemies")
 
@@ -50,6 +58,7 @@ class Config:
 
     # RODE (paper section 2). n_roles = 0 picks k by silhouette.
     n_roles: int = 3
+    outlier_rule: str = "paper"
     role_interval: int = 5
     role_return: str = "paper"
     clustering_start_steps: int = 50_000

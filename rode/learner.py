@@ -136,7 +136,7 @@ class Learner:
             z = self.networks.action_repr.cpu().numpy()
             previous = self.role_action_spaces or None
             try:
-                fit = self.clusterer.fit(z, cfg.n_roles, cfg.seed, previous)
+                fit = self.clusterer.fit(z, cfg.n_roles, cfg.seed, previous, cfg.outlier_rule)
             except ClusteringUnavailable:
                 self.clustering_failures += 1
                 self.next_fit_step = env_steps + retry

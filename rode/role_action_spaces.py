@@ -4,11 +4,11 @@ Actions with similar effects get similar representations z_a, so clustering {z_a
 action space. A cluster of a single action is an outlier and joins every other cluster, so no
 role is left with one action. Unlike the authors' code nothing here knows SMAC's action indices.
 
-Outliers do not use up the role budget k (a deliberate difference from a literal reading of the
-paper): every move direction has its own effect, so plain k-means with k = 3 or 5 often spends
-all but one cluster on single moves and the outlier rule leaves one role with every action
-(measured on MMM2 and 5m_vs_6m). k-means is therefore rerun with k+1, k+2, ... clusters until k
-of them hold more than one action; the smallest such count wins, or the one with the most.
+Every move direction has an effect of its own, so plain k-means with the paper's k = 3 or 5
+can spend all but one cluster on single moves, and the outlier rule then leaves one role with
+every action (measured on MMM2 and 5m_vs_6m). ``outlier_rule="grow_k"`` (not the default)
+keeps outliers from using up the role budget: k-means reruns with k+1, k+2, ... clusters until
+k of them hold more than one action; the smallest such count wins, or the one with the most.
 """
 
 from __future__ import annotations
@@ -20,6 +20,8 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from sklearn.cluster import KMeans
 from sklearn.metrics import silhouette_score
+
+from rode.config import OUTLIER_RULES
 
 
 @dataclass(frozen=True)
@@ -105,10 +107,12 @@ def fit_role_action_spaces(
     k: int,
     seed: int,
     previous: list[list[int]] | None = None,
+    outlier_rule: str = "paper",
 ) -> RoleFit:
     """Cluster action representations [n_actions, d] into role action spaces.
 
     ``k == 0`` picks k by silhouette. ``previous`` (the current spaces) fixes the role order.
+    ``outlier_rule`` is ``Config.outlier_rule``.
     ``labels[a]`` is the role an action's own cluster became; outliers get ids after the roles.
     """
     z = np.asarray(representations, dtype=np.float64)
@@ -118,8 +122,13 @@ def fit_role_action_spaces(
         raise ValueError("action_representations contain NaN or infinite values")
     if k > len(z):
         raise ValueError(f"k={k} is larger than the number of actions ({len(z)})")
+    if outlier_rule not in OUTLIER_RULES:
+        raise ValueError(f"outlier_rule={outlier_rule!r}: must be one of {OUTLIER_RULES}")
     k = k or _choose_k(z, seed)
-    raw, inertia = _kmeans_roles(z, k, seed)
+    if outlier_rule == "grow_k":
+        raw, inertia = _kmeans_roles(z, k, seed)
+    else:
+        raw, _, inertia = _kmeans(z, k, seed)
     clusters = int(raw.max()) + 1
     sizes = np.bincount(raw, minlength=clusters)
     kept = [c for c in range(clusters) if sizes[c] > 1]
@@ -153,7 +162,12 @@ class Clusterer(Protocol):
     """Where the learner gets role action spaces from: in-process or the gRPC service."""
 
     def fit(
-        self, representations: np.ndarray, k: int, seed: int, previous: list[list[int]] | None
+        self,
+        representations: np.ndarray,
+        k: int,
+        seed: int,
+        previous: list[list[int]] | None,
+        outlier_rule: str = "paper",
     ) -> RoleFit: ...
 
 
@@ -161,6 +175,11 @@ class LocalClusterer:
     """Fits in this process; the default when no clustering service is configured."""
 
     def fit(
-        self, representations: np.ndarray, k: int, seed: int, previous: list[list[int]] | None
+        self,
+        representations: np.ndarray,
+        k: int,
+        seed: int,
+        previous: list[list[int]] | None,
+        outlier_rule: str = "paper",
     ) -> RoleFit:
-        return fit_role_action_spaces(representations, k, seed, previous)
+        return fit_role_action_spaces(representations, k, seed, previous, outlier_rule)

@@ -104,14 +104,15 @@ def test_bad_inputs_are_refused() -> None:
         fit_role_action_spaces(bad, 2, seed=0)
 
 
-def test_outliers_do_not_use_up_the_role_budget() -> None:
+def test_grow_k_keeps_outliers_from_using_up_the_role_budget() -> None:
     # Three groups plus two far-away single actions (like lone move directions): k-means with
-    # k=3 alone spends two clusters on the singles and leaves one role with every action.
+    # k=3 spends two clusters on the singles, and the paper's rule leaves one role.
     z = grouped([[0, 1, 2], [3, 4, 5], [6, 7, 8]], noise=0.05, seed=1)
     z = np.vstack([z, np.full((1, 6), 60.0), np.full((1, 6), -60.0)])
-    fit = fit_role_action_spaces(z, 3, seed=0)
-    outliers = {9, 10}
-    assert as_sets(fit.roles) == {
-        frozenset(g) | outliers for g in ([0, 1, 2], [3, 4, 5], [6, 7, 8])
-    }
+    assert fit_role_action_spaces(z, 3, seed=0).roles == [list(range(11))]
+    fit = fit_role_action_spaces(z, 3, seed=0, outlier_rule="grow_k")
+    groups = ([0, 1, 2], [3, 4, 5], [6, 7, 8])
+    assert as_sets(fit.roles) == {frozenset(g) | {9, 10} for g in groups}
     assert set(fit.labels[[9, 10]].tolist()) == {3, 4}  # outliers get ids after the roles
+    with pytest.raises(ValueError, match="outlier_rule='grow'"):
+        fit_role_action_spaces(z, 3, seed=0, outlier_rule="grow")

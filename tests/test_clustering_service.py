@@ -151,6 +151,17 @@ def test_fit_well_separated_roles_outlier_and_matching(stub) -> None:
     ]
 
 
+def test_grow_k_outlier_rule_over_grpc(stub) -> None:
+    # Three groups plus two far-away single actions: with k=3 the paper's rule spends two
+    # clusters on the singles (one role); grow_k reruns k-means until three groups remain.
+    z = np.concatenate([blobs([0.0, 5.0, 10.0], 3), np.full((1, 6), 60.0), np.full((1, 6), -60.0)])
+    paper = stub.FitRoles(request(z, k=3), metadata=AUTH, timeout=30)
+    assert [list(r.actions) for r in paper.roles] == [list(range(11))]
+    grown = stub.FitRoles(request(z, k=3, outlier_rule="grow_k"), metadata=AUTH, timeout=30)
+    roles = sorted(list(r.actions) for r in grown.roles)
+    assert roles == [[0, 1, 2, 9, 10], [3, 4, 5, 9, 10], [6, 7, 8, 9, 10]]
+
+
 def _bad(field_values: dict) -> object:
     m = pb2.Matrix(rows=4, cols=2, values=[0.0, 0, 0, 1, 5, 5, 5, 6])
     req = pb2.FitRolesRequest(action_representations=m, k=2)
@@ -181,6 +192,7 @@ def _bad(field_values: dict) -> object:
         ({"k": 5}, "k"),
         ({"previous": [[0, 1], [2, 4]]}, "previous[1].actions[1]"),
         ({"previous": [[]]}, "previous[0].actions"),
+        ({"outlier_rule": "grow"}, "outlier_rule"),
     ],
 )
 def test_invalid_requests(stub, change: dict, field: str) -> None:

@@ -115,14 +115,16 @@ def test_curve_labels() -> None:
         run_info("d", ablation="full_spaces"),
         run_info("e", map="3m", config={"role_interval": 10}),
         run_info("f", map="3m", algo="vdn"),
+        run_info("g", map="3m", config={"role_interval": 5, "outlier_rule": "grow_k"}),
     ]
     assert curve_labels(runs) == [
         "rode c=5",
         "rode c=10",
         "qmix",
         "rode/full_spaces c=5",
-        "rode",
+        "rode c=10",
         "vdn",
+        "rode grow_k c=5",
     ]
 
 

@@ -99,7 +99,12 @@ class GrpcClusterer:
         self._lock = threading.Lock()
 
     def _request(
-        self, representations: np.ndarray, k: int, seed: int, previous: list[list[int]] | None
+        self,
+        representations: np.ndarray,
+        k: int,
+        seed: int,
+        previous: list[list[int]] | None,
+        outlier_rule: str,
     ) -> Any:
         z = np.asarray(representations, dtype=np.float32)
         if z.ndim != 2:
@@ -113,13 +118,19 @@ class GrpcClusterer:
             seed=seed,
             previous=[pb2.RoleSpace(actions=list(map(int, r))) for r in previous or []],
             previous_version=self.last_version,
+            outlier_rule=outlier_rule,
         )
 
     def fit(
-        self, representations: np.ndarray, k: int, seed: int, previous: list[list[int]] | None
+        self,
+        representations: np.ndarray,
+        k: int,
+        seed: int,
+        previous: list[list[int]] | None,
+        outlier_rule: str = "paper",
     ) -> RoleFit:
         """Fit remotely; ValueError on a request the service rejects as invalid."""
-        request = self._request(representations, k, seed, previous)
+        request = self._request(representations, k, seed, previous, outlier_rule)
         delay = self.backoff_s
         with self._lock:
             for attempt in range(self.retries + 1):

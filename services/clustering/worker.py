@@ -40,7 +40,9 @@ def _serve_stdio() -> None:
         job = json.loads(line)
         try:
             z = np.asarray(job["z"], dtype=np.float64)
-            fit = fit_role_action_spaces(z, job["k"], job["seed"], job["previous"])
+            fit = fit_role_action_spaces(
+                z, job["k"], job["seed"], job["previous"], job["outlier_rule"]
+            )
             reply: dict[str, Any] = {
                 "roles": fit.roles,
                 "labels": fit.labels.tolist(),
@@ -135,6 +137,7 @@ class WorkerPool:
         k: int,
         seed: int,
         previous: list[list[int]] | None,
+        outlier_rule: str,
         time_left: Callable[[], float | None],
         still_wanted: Callable[[], bool],
     ) -> RoleFit:
@@ -148,6 +151,7 @@ class WorkerPool:
                 if not still_wanted() or (deadline is not None and time.monotonic() > deadline):
                     raise FitCancelled("no worker became free before the deadline") from None
         job = {"z": z.tolist(), "k": int(k), "seed": int(seed), "previous": previous}
+        job["outlier_rule"] = outlier_rule
         try:
             worker.stdin.write(json.dumps(job) + "\n")
             worker.stdin.flush()
