@@ -81,6 +81,28 @@ def rotate_run_files(run_dir: Path) -> list[Path]:
     return kept
 
 
+def trim_run_files(run_dir: Path, env_steps: int) -> int:
+    """A resumed run continues from its checkpoint's step. Rows a killed process logged after
+    that checkpoint would repeat those steps (and a role fit it never saved would block the
+    refit's record), so they move to ``<name>.discarded.jsonl``. Returns how many moved."""
+    moved = 0
+    for name in RUN_FILES[:2]:
+        path = run_dir / name
+        if not path.exists():
+            continue
+        lines = [ln + "\n" for ln in path.read_text().splitlines() if ln.strip()]
+        after = [json.loads(ln)["env_steps"] > env_steps for ln in lines]
+        if not any(after):
+            continue
+        with path.with_suffix(".discarded.jsonl").open("a") as f:
+            f.writelines(ln for ln, late in zip(lines, after, strict=True) if late)
+        tmp = path.with_suffix(".jsonl.tmp")
+        tmp.write_text("".join(ln for ln, late in zip(lines, after, strict=True) if not late))
+        tmp.replace(path)
+        moved += sum(after)
+    return moved
+
+
 def append_row(path: Path, row: dict[str, Any]) -> None:
     with path.open("a") as f:
         f.write(json.dumps(row) + "\n")

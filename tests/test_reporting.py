@@ -8,7 +8,7 @@ import torch
 
 from rode.config import Config
 from rode.envs.registry import make_env
-from rode.reporting import RunRecord, rotate_run_files
+from rode.reporting import RunRecord, rotate_run_files, trim_run_files
 
 
 def test_fresh_run_moves_every_record_aside(tmp_path: Path) -> None:
@@ -35,3 +35,20 @@ def test_resumed_run_keeps_its_checkpoint_and_fit_version(tmp_path: Path) -> Non
     first.role_fit(1000, 1, torch.zeros(spec.n_actions, 2), [list(range(spec.n_actions))])
     again = RunRecord(tmp_path, "r", config, spec)
     assert again.info["checkpoint"] == "r@2" and again.fit_version == 1
+
+
+def test_resume_moves_rows_logged_after_the_checkpoint_aside(tmp_path: Path) -> None:
+    # A process killed at 3,500 steps had logged rows and a role fit past its last
+    # checkpoint (2,000): the resumed run redoes those steps, so they must not stay.
+    (tmp_path / "metrics.jsonl").write_text(
+        "".join(f'{{"env_steps": {s}}}\n' for s in (1000, 2000, 3000))
+    )
+    (tmp_path / "role_fits.jsonl").write_text('{"env_steps": 2500, "role_space_version": 1}\n')
+    assert trim_run_files(tmp_path, 2000) == 2
+    assert (tmp_path / "metrics.jsonl").read_text().splitlines() == [
+        '{"env_steps": 1000}',
+        '{"env_steps": 2000}',
+    ]
+    assert (tmp_path / "metrics.discarded.jsonl").read_text() == '{"env_steps": 3000}\n'
+    assert (tmp_path / "role_fits.jsonl").read_text() == ""
+    assert trim_run_files(tmp_path, 2000) == 0  # nothing left to move

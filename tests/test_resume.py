@@ -71,6 +71,8 @@ def test_resume_after_kill_continues_from_last_version(tmp_path: Path) -> None:
     summary = json.loads(out.stdout.strip().splitlines()[-1])
     assert summary["env_steps"] == target
     rows = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    steps = [r["env_steps"] for r in rows]
+    assert steps == sorted(set(steps))  # rows logged after the checkpoint were moved aside
     resumed = [r for r in rows if r["env_steps"] > saved_steps]
     assert resumed and min(r["env_steps"] for r in resumed) <= saved_steps + 1000
     latest = registry.show("r@latest")["metadata"]

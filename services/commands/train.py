@@ -20,7 +20,7 @@ from rode.checkpoint import Checkpoint, CheckpointError
 from rode.config import ABLATIONS, ALGOS, Config, ConfigError, build_config, parse_sets
 from rode.envs.registry import UnknownEnvError, map_preset
 from rode.local_trainer import LocalTrainer
-from rode.reporting import rotate_run_files
+from rode.reporting import rotate_run_files, trim_run_files
 from rode.role_action_spaces import Clusterer, LocalClusterer
 from services.distributed.driver import (
     DistributedOptions,
@@ -140,6 +140,10 @@ def run(args: argparse.Namespace) -> int:
 
     if resume is None and (kept := rotate_run_files(run_dir)):
         print(f"a previous run's files were moved to {', '.join(map(str, kept))}", file=sys.stderr)
+    if resume is not None and (moved := trim_run_files(run_dir, resume.metadata["env_steps"])):
+        print(
+            f"{moved} rows logged after the checkpoint moved to *.discarded.jsonl", file=sys.stderr
+        )
     address, server = _clustering_address(args.clustering)
     try:
         if args.local:
