@@ -2,6 +2,7 @@
 
     python benchmarks/reproduce.py list [EXP ...]        # each run: env steps done / budget
     python benchmarks/reproduce.py run EXP ... [--parallel 2] [--hours H] [--steps N] [--maps M]
+                                               [--seeds S]
     python benchmarks/reproduce.py report EXP ...        # JSON + PNG into benchmarks/results/
 
 ``--root DIR`` and ``--registry URL`` (before the verb) put run dirs and checkpoints elsewhere.
@@ -197,14 +198,20 @@ class Queue:
             fresh.rename(kept)
 
 
-def _runs(names: list[str], maps: list[str] | None = None) -> list[Run]:
+def _runs(
+    names: list[str], maps: list[str] | None = None, seeds: list[int] | None = None
+) -> list[Run]:
     """The named grids' runs in order, each once (grids share their baseline runs)."""
     runs = [r for n in names or list(EXPERIMENTS) for r in EXPERIMENTS[n]]
-    return [r for r in dict.fromkeys(runs) if not maps or r.map in maps]
+    return [
+        r
+        for r in dict.fromkeys(runs)
+        if (not maps or r.map in maps) and (seeds is None or r.seed in seeds)
+    ]
 
 
 def cmd_list(args: argparse.Namespace) -> None:
-    for run in _runs(args.experiments, args.maps):
+    for run in _runs(args.experiments, args.maps, args.seeds):
         steps = args.queue.done_steps(run)
         mark = "done" if steps >= run.steps else ("part" if steps else "todo")
         print(f"{mark}  {steps:>9,d}/{run.steps:>9,d}  {run.name}")
@@ -223,7 +230,7 @@ def _last_progress(log: Path) -> str:
 def cmd_run(args: argparse.Namespace) -> None:
     deadline = time.time() + args.hours * 3600 if args.hours else float("inf")
     queue: Queue = args.queue
-    grid = _runs(args.experiments, args.maps)
+    grid = _runs(args.experiments, args.maps, args.seeds)
     pending = [r for r in grid if queue.done_steps(r) < _budget(r, args.steps)]
     print(f"{len(pending)} runs to go; --parallel {args.parallel}", flush=True)
     stopping = False
@@ -407,14 +414,20 @@ def _wall_seconds(rows: list[dict]) -> float:
     return total
 
 
+ALL_EXPERIMENTS = f"experiments (default: all): {', '.join(EXPERIMENTS)}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", type=Path, default=QUEUE, help="run dirs (kept in git)")
     ap.add_argument("--registry", default=REGISTRY, help="where checkpoints go")
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("list", help="each run's env steps against its budget")
-    p.add_argument("experiments", nargs="*", choices=list(EXPERIMENTS))
+    p.add_argument("experiments", nargs="*", metavar="EXP", help=ALL_EXPERIMENTS)
     p.add_argument("--maps", nargs="+", help="only runs on these maps")
+    p.add_argument(
+        "--seeds", nargs="+", type=int, help="only these seeds (say, 0 everywhere first)"
+    )
     p.set_defaults(func=cmd_list)
     p = sub.add_parser("run", help="run or continue the grid's unfinished runs")
     p.add_argument("experiments", nargs="+", choices=list(EXPERIMENTS))
@@ -422,12 +435,18 @@ def main() -> None:
     p.add_argument("--hours", type=float, help="stop every run (with a checkpoint) after this")
     p.add_argument("--steps", type=int, help="cap every budget (a first pass)")
     p.add_argument("--maps", nargs="+", help="only runs on these maps")
+    p.add_argument(
+        "--seeds", nargs="+", type=int, help="only these seeds (say, 0 everywhere first)"
+    )
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("report", help="figures and tables into benchmarks/results/reproduce")
-    p.add_argument("experiments", nargs="*", choices=list(EXPERIMENTS))
+    p.add_argument("experiments", nargs="*", metavar="EXP", help=ALL_EXPERIMENTS)
     p.add_argument("--out", type=Path, default=RESULTS)
     p.set_defaults(func=cmd_report)
     args = ap.parse_args()
+    # (argparse rejects an empty nargs="*" list against choices, so these are checked here)
+    if unknown := [e for e in args.experiments if e not in EXPERIMENTS]:
+        ap.error(f"unknown experiment {unknown[0]!r}: choose from {', '.join(EXPERIMENTS)}")
     args.queue = Queue(args.root, args.registry)
     args.func(args)
 

@@ -38,10 +38,17 @@ def test_grids_share_the_benchmark_rode_runs_as_their_baseline() -> None:
     assert len(c5) == 3 and len(baseline) == 6 and set(c5 + baseline) <= benchmark
     both = reproduce._runs(["benchmark", "interval"])
     assert len(both) == len(set(both)) == len(benchmark) + 6  # c=3 and c=7 runs only added
+    first = reproduce._runs(["benchmark", "interval"], maps=["3s_vs_5z"], seeds=[0])
+    assert [r.name for r in first] == [
+        "benchmark-rode-3s_vs_5z-s0",
+        "benchmark-qmix-3s_vs_5z-s0",
+        "interval-rode-c3-3s_vs_5z-s0",
+        "interval-rode-c7-3s_vs_5z-s0",
+    ]
 
 
 def _queue(queue: object, **kw: object) -> None:
-    args = {"queue": queue, "experiments": ["toy"], "parallel": 1, "maps": None}
+    args = {"queue": queue, "experiments": ["toy"], "parallel": 1, "maps": None, "seeds": None}
     args |= {"hours": None, "steps": None}
     reproduce.cmd_run(argparse.Namespace(**{**args, **kw}))
 
@@ -98,3 +105,17 @@ def test_queue_stops_with_a_checkpoint_and_continues(
     assert run.name in (out / "toy" / "summary.md").read_text()
     assert (out / "toy" / "learning_curves.json").exists()
     assert (out / "toy" / "learning_curves.png").stat().st_size > 0
+
+
+def test_list_defaults_to_every_experiment_and_names_an_unknown_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    root = ["reproduce.py", "--root", str(tmp_path), "--registry", f"file://{tmp_path}/r"]
+    monkeypatch.setattr(sys, "argv", [*root, "list", "--seeds", "0"])
+    reproduce.main()
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == len(reproduce._runs([], seeds=[0])) and lines[0].startswith("todo")
+    monkeypatch.setattr(sys, "argv", [*root, "list", "nope"])
+    with pytest.raises(SystemExit) as exit_:
+        reproduce.main()
+    assert exit_.value.code == 2 and "unknown experiment 'nope'" in capsys.readouterr().err
