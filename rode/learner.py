@@ -27,6 +27,7 @@ from rode.networks import RodeNetworks, one_hot_last_actions
 from rode.role_action_spaces import (
     Clusterer,
     ClusteringUnavailable,
+    FitRequest,
     LocalClusterer,
     random_role_action_spaces,
 )
@@ -136,7 +137,9 @@ class Learner:
             z = self.networks.action_repr.cpu().numpy()
             previous = self.role_action_spaces or None
             try:
-                fit = self.clusterer.fit(z, cfg.n_roles, cfg.seed, previous, cfg.outlier_rule)
+                fit = self.clusterer.fit(
+                    FitRequest(z, cfg.n_roles, cfg.seed, previous, cfg.outlier_rule)
+                )
             except ClusteringUnavailable:
                 self.clustering_failures += 1
                 self.next_fit_step = env_steps + retry

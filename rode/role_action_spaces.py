@@ -158,28 +158,31 @@ class ClusteringUnavailable(RuntimeError):
     """The clusterer could not answer (e.g. the service is down); keep the current spaces."""
 
 
+@dataclass(frozen=True)
+class FitRequest:
+    """One clustering job, as every clusterer (in-process, gRPC, service worker) takes it:
+    the arguments of ``fit_role_action_spaces``."""
+
+    representations: np.ndarray
+    k: int
+    seed: int
+    previous: list[list[int]] | None = None
+    outlier_rule: str = "paper"
+
+    def run(self) -> RoleFit:
+        return fit_role_action_spaces(
+            self.representations, self.k, self.seed, self.previous, self.outlier_rule
+        )
+
+
 class Clusterer(Protocol):
     """Where the learner gets role action spaces from: in-process or the gRPC service."""
 
-    def fit(
-        self,
-        representations: np.ndarray,
-        k: int,
-        seed: int,
-        previous: list[list[int]] | None,
-        outlier_rule: str = "paper",
-    ) -> RoleFit: ...
+    def fit(self, request: FitRequest) -> RoleFit: ...
 
 
 class LocalClusterer:
     """Fits in this process; the default when no clustering service is configured."""
 
-    def fit(
-        self,
-        representations: np.ndarray,
-        k: int,
-        seed: int,
-        previous: list[list[int]] | None,
-        outlier_rule: str = "paper",
-    ) -> RoleFit:
-        return fit_role_action_spaces(representations, k, seed, previous, outlier_rule)
+    def fit(self, request: FitRequest) -> RoleFit:
+        return request.run()

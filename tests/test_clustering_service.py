@@ -21,7 +21,7 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from rode.role_action_spaces import ClusteringUnavailable
+from rode.role_action_spaces import ClusteringUnavailable, FitRequest
 from services.clustering.client import GrpcClusterer, check_health, make_channel
 from services.clustering.proto import SERVICE_NAME, pb2, pb2_grpc
 
@@ -207,7 +207,7 @@ def test_client_maps_invalid_argument_to_value_error(server: Server) -> None:
         GrpcClusterer(server.address, token=TOKEN, retries=0) as client,
         pytest.raises(ValueError, match=r"^k:"),
     ):
-        client.fit(blobs([0.0, 5.0], 2), k=9, seed=0, previous=None)
+        client.fit(FitRequest(blobs([0.0, 5.0], 2), k=9, seed=0))
 
 
 @pytest.mark.parametrize("metadata", [(), (("authorization", "Bearer wrong"),)])
@@ -259,7 +259,7 @@ def test_client_survives_stop_and_restart() -> None:
     z = blobs([0.0, 5.0, 10.0], 3)
     client = GrpcClusterer(srv.address, token=TOKEN, timeout_s=3, retries=2, backoff_s=0.05)
     try:
-        assert len(client.fit(z, 3, 0, None).roles) == 3
+        assert len(client.fit(FitRequest(z, 3, 0)).roles) == 3
         v1 = client.last_version
 
         # SIGTERM: health watchers see NOT_SERVING, then the process exits cleanly.
@@ -273,11 +273,11 @@ def test_client_survives_stop_and_restart() -> None:
         assert srv.proc.wait(20) == 0
 
         with pytest.raises(ClusteringUnavailable):
-            client.fit(z, 3, 0, None)
+            client.fit(FitRequest(z, 3, 0))
         assert client.failures == 1 and client.attempt_failures == 3
 
         srv = Server(port, mport).start()
-        fit = client.fit(z, 3, 0, [[0, 1, 2], [3, 4, 5], [6, 7, 8]])
+        fit = client.fit(FitRequest(z, 3, 0, [[0, 1, 2], [3, 4, 5], [6, 7, 8]]))
         assert fit.roles == [[0, 1, 2], [3, 4, 5], [6, 7, 8]]
         assert client.failures == 1
         assert client.last_version > v1  # versions keep increasing across the restart
@@ -302,10 +302,10 @@ def test_tls(tmp_path: Path) -> None:
     try:
         z = blobs([0.0, 5.0], 3)
         with GrpcClusterer(srv.address, token=TOKEN, tls_ca=str(cert), retries=0) as client:
-            assert sorted(client.fit(z, 2, 0, None).roles) == [[0, 1, 2], [3, 4, 5]]
+            assert sorted(client.fit(FitRequest(z, 2, 0)).roles) == [[0, 1, 2], [3, 4, 5]]
         plain = GrpcClusterer(srv.address, token=TOKEN, retries=0, timeout_s=2)
         with pytest.raises(ClusteringUnavailable):
-            plain.fit(z, 2, 0, None)
+            plain.fit(FitRequest(z, 2, 0))
         plain.close()
     finally:
         srv.kill()

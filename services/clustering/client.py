@@ -17,7 +17,7 @@ import grpc
 import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from rode.role_action_spaces import ClusteringUnavailable, RoleFit
+from rode.role_action_spaces import ClusteringUnavailable, FitRequest, RoleFit
 from services.clustering.proto import SERVICE_NAME, pb2, pb2_grpc
 from services.clustering.server import AUTH_HEADER, DEFAULT_MAX_MESSAGE_BYTES
 
@@ -98,15 +98,8 @@ class GrpcClusterer:
         self._stub = pb2_grpc.RoleClusteringStub(self._channel)
         self._lock = threading.Lock()
 
-    def _request(
-        self,
-        representations: np.ndarray,
-        k: int,
-        seed: int,
-        previous: list[list[int]] | None,
-        outlier_rule: str,
-    ) -> Any:
-        z = np.asarray(representations, dtype=np.float32)
+    def _message(self, request: FitRequest) -> Any:
+        z = np.asarray(request.representations, dtype=np.float32)
         if z.ndim != 2:
             raise ValueError(f"action_representations must be 2-D, got shape {z.shape}")
         return pb2.FitRolesRequest(
@@ -114,29 +107,22 @@ class GrpcClusterer:
             action_representations=pb2.Matrix(
                 rows=z.shape[0], cols=z.shape[1], values=z.ravel().tolist()
             ),
-            k=k,
-            seed=seed,
-            previous=[pb2.RoleSpace(actions=list(map(int, r))) for r in previous or []],
+            k=request.k,
+            seed=request.seed,
+            previous=[pb2.RoleSpace(actions=list(map(int, r))) for r in request.previous or []],
             previous_version=self.last_version,
-            outlier_rule=outlier_rule,
+            outlier_rule=request.outlier_rule,
         )
 
-    def fit(
-        self,
-        representations: np.ndarray,
-        k: int,
-        seed: int,
-        previous: list[list[int]] | None,
-        outlier_rule: str = "paper",
-    ) -> RoleFit:
+    def fit(self, request: FitRequest) -> RoleFit:
         """Fit remotely; ValueError on a request the service rejects as invalid."""
-        request = self._request(representations, k, seed, previous, outlier_rule)
+        message = self._message(request)
         delay = self.backoff_s
         with self._lock:
             for attempt in range(self.retries + 1):
                 try:
                     reply = self._stub.FitRoles(
-                        request, timeout=self.timeout_s, metadata=self._metadata
+                        message, timeout=self.timeout_s, metadata=self._metadata
                     )
                 except grpc.RpcError as exc:
                     code = exc.code()

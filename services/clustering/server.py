@@ -13,7 +13,7 @@ import time
 from collections.abc import Callable
 from concurrent import futures
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any
 
 import grpc
 import numpy as np
@@ -22,6 +22,7 @@ from grpc_reflection.v1alpha import reflection
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
 
 from rode.config import OUTLIER_RULES
+from rode.role_action_spaces import FitRequest
 from services.clustering.proto import SERVICE_NAME, pb2, pb2_grpc
 from services.clustering.worker import FitCancelled, WorkerPool
 
@@ -83,17 +84,7 @@ def _field_error(context: grpc.ServicerContext, message: str) -> None:
     context.abort(grpc.StatusCode.INVALID_ARGUMENT, message)
 
 
-class FitArgs(NamedTuple):
-    """A validated request, in ``WorkerPool.fit``'s argument order."""
-
-    z: np.ndarray
-    k: int
-    seed: int
-    previous: list[list[int]] | None
-    outlier_rule: str
-
-
-def validate_request(request: Any) -> FitArgs:
+def validate_request(request: Any) -> FitRequest:
     """The request's fit arguments, or ValueError naming the offending field."""
     m = request.action_representations
     if not request.HasField("action_representations"):
@@ -130,7 +121,7 @@ def validate_request(request: Any) -> FitArgs:
     rule = request.outlier_rule or "paper"
     if rule not in OUTLIER_RULES:
         raise ValueError(f"outlier_rule: {rule!r} is not one of {', '.join(OUTLIER_RULES)}")
-    return FitArgs(z, int(request.k), int(request.seed), previous or None, rule)
+    return FitRequest(z, int(request.k), int(request.seed), previous or None, rule)
 
 
 class RoleClusteringServicer(pb2_grpc.RoleClusteringServicer):
@@ -144,12 +135,12 @@ class RoleClusteringServicer(pb2_grpc.RoleClusteringServicer):
 
     def FitRoles(self, request: Any, context: grpc.ServicerContext) -> Any:
         try:
-            fit_args = validate_request(request)
+            fit_request = validate_request(request)
         except ValueError as exc:
             _field_error(context, str(exc))
         start = time.perf_counter()
         try:
-            fit = self._pool.fit(*fit_args, context.time_remaining, context.is_active)
+            fit = self._pool.fit(fit_request, context.time_remaining, context.is_active)
         except FitCancelled as exc:
             self._metrics.cancelled.inc()
             context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, str(exc))

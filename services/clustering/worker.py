@@ -21,7 +21,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from rode.role_action_spaces import RoleFit
+from rode.role_action_spaces import FitRequest, RoleFit
 
 
 class FitCancelled(Exception):
@@ -30,8 +30,6 @@ class FitCancelled(Exception):
 
 def _serve_stdio() -> None:
     """The worker's loop: one JSON job per line on stdin, one JSON reply per line on stdout."""
-    from rode.role_action_spaces import fit_role_action_spaces
-
     out = os.fdopen(os.dup(sys.stdout.fileno()), "w")
     sys.stdout = sys.stderr  # stray prints must not corrupt the protocol
     out.write('{"ready": true}\n')
@@ -40,9 +38,7 @@ def _serve_stdio() -> None:
         job = json.loads(line)
         try:
             z = np.asarray(job["z"], dtype=np.float64)
-            fit = fit_role_action_spaces(
-                z, job["k"], job["seed"], job["previous"], job["outlier_rule"]
-            )
+            fit = FitRequest(z, job["k"], job["seed"], job["previous"], job["outlier_rule"]).run()
             reply: dict[str, Any] = {
                 "roles": fit.roles,
                 "labels": fit.labels.tolist(),
@@ -133,11 +129,7 @@ class WorkerPool:
 
     def fit(
         self,
-        z: np.ndarray,
-        k: int,
-        seed: int,
-        previous: list[list[int]] | None,
-        outlier_rule: str,
+        request: FitRequest,
         time_left: Callable[[], float | None],
         still_wanted: Callable[[], bool],
     ) -> RoleFit:
@@ -150,8 +142,13 @@ class WorkerPool:
             except queue.Empty:
                 if not still_wanted() or (deadline is not None and time.monotonic() > deadline):
                     raise FitCancelled("no worker became free before the deadline") from None
-        job = {"z": z.tolist(), "k": int(k), "seed": int(seed), "previous": previous}
-        job["outlier_rule"] = outlier_rule
+        job = {
+            "z": np.asarray(request.representations).tolist(),
+            "k": int(request.k),
+            "seed": int(request.seed),
+            "previous": request.previous,
+            "outlier_rule": request.outlier_rule,
+        }
         try:
             worker.stdin.write(json.dumps(job) + "\n")
             worker.stdin.flush()
