@@ -29,7 +29,10 @@ from services.distributed.rollout import EvalWorker, RolloutWorker
 from services.errors import RunFailed
 
 COLLECT_STEPS = 25  # actor steps per collect call: a restart loses at most this much work
-LEARNER_TIMEOUT_S = 60.0
+LEARNER_TIMEOUT_S = 60.0  # a learner that takes longer to answer a call is taken for dead
+# ...except for its first answer, which waits for Ray to start the actor's process and for
+# it to import torch: over 60 s on a 2-core machine with two busy processes beside it.
+LEARNER_START_TIMEOUT_S = 300.0
 
 
 @dataclass
@@ -101,6 +104,7 @@ class DistributedTrainer:
         self._eval = (
             ray.remote(EvalWorker).options(num_cpus=0).remote(cfg, self._learner, options.run)
         )
+        self._learner_answered = False
         self.incarnations = dict.fromkeys(range(options.actors), 0)
         self.workers: dict[int, Any] = {}
 
@@ -110,13 +114,20 @@ class DistributedTrainer:
 
     # -- the learner, guarded: its death ends the run with a one-line message ----------------
 
-    def _learner_call(self, method: str, *args: Any, timeout: float = LEARNER_TIMEOUT_S) -> Any:
+    def _learner_call(self, method: str, *args: Any) -> Any:
+        timeout = LEARNER_TIMEOUT_S if self._learner_answered else LEARNER_START_TIMEOUT_S
         try:
-            return ray.get(getattr(self._learner, method).remote(*args), timeout=timeout)
-        except (RayActorError, GetTimeoutError) as exc:
+            answer = ray.get(getattr(self._learner, method).remote(*args), timeout=timeout)
+            self._learner_answered = True
+            return answer
+        except RayActorError:
+            last = self.last_checkpoint or "none"
+            raise RunFailed(f"the replay learner died; last checkpoint: {last}") from None
+        except GetTimeoutError:
             last = self.last_checkpoint or "none"
             raise RunFailed(
-                f"the replay learner died ({type(exc).__name__}); last checkpoint: {last}"
+                f"the replay learner did not answer {method}() within {timeout:.0f} s; "
+                f"last checkpoint: {last}"
             ) from None
         except RayError as exc:
             last = self.last_checkpoint or "none"
