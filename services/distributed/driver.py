@@ -121,20 +121,13 @@ class DistributedTrainer:
             self._learner_answered = True
             return answer
         except RayActorError:
-            last = self.last_checkpoint or "none"
-            raise RunFailed(f"the replay learner died; last checkpoint: {last}") from None
+            why = "died"
         except GetTimeoutError:
-            last = self.last_checkpoint or "none"
-            raise RunFailed(
-                f"the replay learner did not answer {method}() within {timeout:.0f} s; "
-                f"last checkpoint: {last}"
-            ) from None
+            why = f"did not answer {method}() within {timeout:.0f} s"
         except RayError as exc:
-            last = self.last_checkpoint or "none"
-            reason = str(exc).strip().splitlines()[-1]
-            raise RunFailed(
-                f"the replay learner failed: {reason}; last checkpoint: {last}"
-            ) from None
+            why = f"failed: {str(exc).strip().splitlines()[-1]}"
+        last = self.last_checkpoint or "none"
+        raise RunFailed(f"the replay learner {why}; last checkpoint: {last}") from None
 
     def restore(self, ckpt: Checkpoint) -> None:
         self._learner_call("restore", ckpt)
