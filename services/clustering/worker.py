@@ -37,8 +37,8 @@ def _serve_stdio() -> None:
     for line in sys.stdin:
         job = json.loads(line)
         try:
-            z = np.asarray(job["z"], dtype=np.float64)
-            fit = FitRequest(z, job["k"], job["seed"], job["previous"], job["outlier_rule"]).run()
+            job["representations"] = np.asarray(job["representations"], dtype=np.float64)
+            fit = FitRequest(**job).run()
             reply: dict[str, Any] = {
                 "roles": fit.roles,
                 "labels": fit.labels.tolist(),
@@ -142,13 +142,7 @@ class WorkerPool:
             except queue.Empty:
                 if not still_wanted() or (deadline is not None and time.monotonic() > deadline):
                     raise FitCancelled("no worker became free before the deadline") from None
-        job = {
-            "z": np.asarray(request.representations).tolist(),
-            "k": int(request.k),
-            "seed": int(request.seed),
-            "previous": request.previous,
-            "outlier_rule": request.outlier_rule,
-        }
+        job = {**vars(request), "representations": np.asarray(request.representations).tolist()}
         try:
             worker.stdin.write(json.dumps(job) + "\n")
             worker.stdin.flush()
