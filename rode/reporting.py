@@ -65,7 +65,8 @@ def say(row: dict[str, Any], total_steps: int) -> None:
     print(progress_line(row, total_steps), file=sys.stderr, flush=True)
 
 
-RUN_FILES = ("metrics.jsonl", "role_fits.jsonl", "run.json")
+ROW_FILES = ("metrics.jsonl", "role_fits.jsonl")  # one JSON row per line, each with env_steps
+RUN_FILES = (*ROW_FILES, "run.json")
 
 
 def rotate_run_files(run_dir: Path) -> list[Path]:
@@ -86,7 +87,7 @@ def trim_run_files(run_dir: Path, env_steps: int) -> int:
     that checkpoint would repeat those steps (and a role fit it never saved would block the
     refit's record), so they move to ``<name>.discarded.jsonl``. Returns how many moved."""
     moved = 0
-    for name in RUN_FILES[:2]:
+    for name in ROW_FILES:
         path = run_dir / name
         if not path.exists():
             continue

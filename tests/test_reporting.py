@@ -10,30 +10,34 @@ from rode.config import Config
 from rode.envs.registry import make_env
 from rode.reporting import RunRecord, rotate_run_files, trim_run_files
 
+CONFIG = Config(map="toy/rendezvous").validate()
+SPEC = make_env(CONFIG.map, 1, 0).spec
+
+
+def _record(run_dir: Path, name: str, checkpoint: str | None = None) -> RunRecord:
+    """A run record, optionally with a saved checkpoint and one role fit at 1,000 steps."""
+    record = RunRecord(run_dir, name, CONFIG, SPEC)
+    if checkpoint:
+        record.checkpoint_saved(checkpoint)
+        record.role_fit(1000, 1, torch.zeros(SPEC.n_actions, 2), [list(range(SPEC.n_actions))])
+    return record
+
 
 def test_fresh_run_moves_every_record_aside(tmp_path: Path) -> None:
-    config = Config(map="toy/rendezvous").validate()
-    spec = make_env(config.map, 1, 0).spec
-    old = RunRecord(tmp_path, "old", config, spec)
-    old.checkpoint_saved("old@3")
-    old.role_fit(1000, 1, torch.zeros(spec.n_actions, 2), [list(range(spec.n_actions))])
+    _record(tmp_path, "old", checkpoint="old@3")
     (tmp_path / "metrics.jsonl").write_text('{"env_steps": 1000}\n')
 
     kept = rotate_run_files(tmp_path)
     assert sorted(p.name.split(".")[0] for p in kept) == ["metrics", "role_fits", "run"]
-    fresh = RunRecord(tmp_path, "new", config, spec)
+    fresh = _record(tmp_path, "new")
     assert fresh.info["checkpoint"] is None and fresh.fit_version == 0
-    fresh.role_fit(500, 1, torch.zeros(spec.n_actions, 2), [list(range(spec.n_actions))])
+    fresh.role_fit(500, 1, torch.zeros(SPEC.n_actions, 2), [list(range(SPEC.n_actions))])
     assert (tmp_path / "role_fits.jsonl").read_text().count("\n") == 1
 
 
 def test_resumed_run_keeps_its_checkpoint_and_fit_version(tmp_path: Path) -> None:
-    config = Config(map="toy/rendezvous").validate()
-    spec = make_env(config.map, 1, 0).spec
-    first = RunRecord(tmp_path, "r", config, spec)
-    first.checkpoint_saved("r@2")
-    first.role_fit(1000, 1, torch.zeros(spec.n_actions, 2), [list(range(spec.n_actions))])
-    again = RunRecord(tmp_path, "r", config, spec)
+    _record(tmp_path, "r", checkpoint="r@2")
+    again = _record(tmp_path, "r")
     assert again.info["checkpoint"] == "r@2" and again.fit_version == 1
 
 
