@@ -58,6 +58,8 @@ REGISTRY = f"file://{ROOT / 'runs' / 'reproduce' / 'registry'}"
 RESULTS = ROOT / "benchmarks" / "results" / "reproduce"
 RODE = str(ROOT / ".venv" / "bin" / "rode")
 SEEDS = (0, 1, 2)
+MILESTONES = (200_000, 300_000, 500_000)  # env steps at which reports quote the test win rate
+SOLVED = 0.9  # the test win rate whose first crossing measures sample efficiency
 KEEP_VERSIONS = 2  # registry versions kept per run once it exits (the latest plus one)
 STATUS_SECONDS = 60.0
 
@@ -332,7 +334,9 @@ def _markdown(table: list[dict]) -> str:
         )
         if any(k in row for row in table)
     ]
-    head = ["run", "seed", "env steps", "budget", "test win", "wall h", *extra]
+    marks = [f"win at {m // 1000}K" for m in MILESTONES]
+    head = ["run", "seed", "env steps", "budget", *marks, f"first win >= {SOLVED}", "test win"]
+    head += ["wall h", *extra]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for row in table:
         win = row["test_win_rate"]
@@ -341,7 +345,9 @@ def _markdown(table: list[dict]) -> str:
             row["seed"],
             f"{row['env_steps']:,d}",
             f"{row['budget']:,d}",
-            "-" if win is None else f"{win:.3f}",
+            *(_cell(row["test_win_at"][str(m)]) for m in MILESTONES),
+            _cell(row["first_solved_env_steps"]),
+            _cell(win),
             row["wall_hours"],
         ]
         cells += [_cell(row.get(k)) for k in extra]
@@ -352,7 +358,9 @@ def _markdown(table: list[dict]) -> str:
 def _cell(value: object) -> str:
     if value is None:
         return "-"
-    return f"{value:.3f}" if isinstance(value, float) else str(value)
+    if isinstance(value, float):
+        return f"{value:.3f}"
+    return f"{value:,d}" if isinstance(value, int) else str(value)
 
 
 def _spaces_text(spaces: list[list[int]], labels: list[str]) -> str:
@@ -399,9 +407,22 @@ def _summary(queue: Queue, run: Run) -> dict[str, object]:
         "env_steps": queue.done_steps(run),
         "test_win_rate": tests[-1]["test_battle_won_mean"] if tests else None,
         "test_return": tests[-1].get("test_return_mean") if tests else None,
+        **_milestones(tests),
         "wall_hours": round(_wall_seconds(rows) / 3600, 2),
         **at_t_e,
     }
+
+
+def _milestones(tests: list[dict]) -> dict[str, object]:
+    """Sample efficiency: the test win at fixed budgets and the first step it reached SOLVED."""
+    wins = [(int(r["env_steps"]), float(r["test_battle_won_mean"])) for r in tests]
+    at = {}
+    for m in MILESTONES:
+        # The latest test at or before m, and only where the run got that far.
+        before = [w for step, w in wins if step <= m]
+        at[str(m)] = before[-1] if before and wins[-1][0] >= m else None
+    first = next((step for step, w in wins if w >= SOLVED), None)
+    return {"test_win_at": at, "first_solved_env_steps": first}
 
 
 def _wall_seconds(rows: list[dict]) -> float:

@@ -119,3 +119,16 @@ def test_list_defaults_to_every_experiment_and_names_an_unknown_one(
     with pytest.raises(SystemExit) as exit_:
         reproduce.main()
     assert exit_.value.code == 2 and "unknown experiment 'nope'" in capsys.readouterr().err
+
+
+def test_milestones_quote_the_latest_test_before_each_budget_and_the_first_solved_step() -> None:
+    wins = [(100_000, 0.0), (190_000, 0.5), (210_000, 0.95), (300_000, 0.8), (400_000, 1.0)]
+    tests = [{"env_steps": s, "test_battle_won_mean": w} for s, w in wins]
+    got = reproduce._milestones(tests)
+    # 500K is past the last test: the run did not get there, so no number is quoted for it.
+    assert got["test_win_at"] == {"200000": 0.5, "300000": 0.8, "500000": None}
+    assert got["first_solved_env_steps"] == 210_000
+    assert reproduce._milestones(tests[:2]) == {
+        "test_win_at": {"200000": None, "300000": None, "500000": None},
+        "first_solved_env_steps": None,
+    }
