@@ -15,6 +15,8 @@ to ``<run dir>/resume/``: the queue's memory across machines. A run continues fr
 registry, else from ``resume/``; it is done when it has logged its budget (``resume/`` is
 then deleted). At the ``--hours`` deadline (or on Ctrl-C) the queue sends its children
 SIGTERM once; they save a checkpoint and exit, so the same command continues the grid later.
+Each run dir is locked (``queue.lock``) while a child trains it, so a second queue started
+in another shell skips that run instead of training it twice.
 ``--steps`` caps every budget for a first pass; running again without it extends the same
 runs to the full budget.
 
@@ -32,6 +34,7 @@ Experiments (issue 7; paper sections 4.1-4.3 and appendix D):
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import os
 import shutil
@@ -42,6 +45,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
@@ -147,6 +151,17 @@ class Queue:
 
     def run_dir(self, run: Run) -> Path:
         return self.root / run.exp / run.name
+
+    def claim(self, run: Run) -> TextIO | None:
+        """Lock the run dir, or None if another queue (another shell, say) is training it."""
+        self.run_dir(run).mkdir(parents=True, exist_ok=True)
+        lock = (self.run_dir(run) / "queue.lock").open("a")
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock.close()
+            return None
+        return lock
 
     def _latest(self, run: Run) -> int | None:
         try:
@@ -258,6 +273,7 @@ def _drive(
 ) -> None:
     """Keep ``--parallel`` children busy until the grid is done or it is time to stop."""
     active: dict[subprocess.Popen, Run] = {}
+    locks: dict[subprocess.Popen, TextIO] = {}
     told: set[subprocess.Popen] = set()  # a second SIGTERM would kill a child mid-save
     last_status = 0.0
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -269,15 +285,26 @@ def _drive(
                 told.add(proc)
         while pending and len(active) < args.parallel and not stopping():
             run = pending.pop(0)
-            queue.run_dir(run).mkdir(parents=True, exist_ok=True)
+            lock = queue.claim(run)
+            if lock is None:
+                print(f"skip {run.name}: another queue is running it", flush=True)
+                continue
+            if queue.done_steps(run) >= _budget(run, args.steps):  # finished by another queue
+                lock.close()
+                continue
             cmd = queue.command(run, _budget(run, args.steps))
             print(f"start {run.name}{' (resume)' if '--resume' in cmd else ''}", flush=True)
             with (queue.run_dir(run) / "train.log").open("a") as log:
-                active[subprocess.Popen(cmd, stdout=log, stderr=log, env=env, cwd=ROOT)] = run
+                # The child shares the lock, so it holds even if this queue is killed.
+                child = subprocess.Popen(
+                    cmd, stdout=log, stderr=log, env=env, cwd=ROOT, pass_fds=(lock.fileno(),)
+                )
+            active[child], locks[child] = run, lock
         time.sleep(2.0)
         for proc in [p for p in active if p.poll() is not None]:
             run = active.pop(proc)
             queue.keep_for_later(run)
+            locks.pop(proc).close()  # only once resume/ is written
             steps = queue.done_steps(run)
             print(f"exit {proc.returncode} {run.name} at {steps:,d} steps", flush=True)
         if time.time() - last_status > STATUS_SECONDS and active:

@@ -107,6 +107,23 @@ def test_queue_stops_with_a_checkpoint_and_continues(
     assert (out / "toy" / "learning_curves.png").stat().st_size > 0
 
 
+def test_a_run_another_queue_holds_is_skipped_not_trained_twice(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = reproduce.Run("toy", "toy/rendezvous", "rode", 0, 1000)
+    queue = reproduce.Queue(tmp_path / "queue", f"file://{tmp_path}/registry")
+    other = queue.claim(run)  # what a second shell's queue holds while it trains the run
+    assert other is not None and queue.claim(run) is None
+    args = argparse.Namespace(parallel=1, steps=None)
+    reproduce._drive(queue, [run], args, deadline=float("inf"), stopping=lambda: False)
+    assert f"skip {run.name}: another queue is running it" in capsys.readouterr().out
+    assert not (queue.run_dir(run) / "train.log").exists()
+    other.close()
+    again = queue.claim(run)
+    assert again is not None  # free once the other queue lets go
+    again.close()
+
+
 def test_list_defaults_to_every_experiment_and_names_an_unknown_one(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
