@@ -228,10 +228,33 @@ def _runs(
 
 
 def cmd_list(args: argparse.Namespace) -> None:
+    """Each run's progress, then what is left in run-hours at the speeds measured so far."""
+    speeds = _measured_speeds(args.queue)
+    hours, to_go, unmeasured = 0.0, 0, 0
     for run in _runs(args.experiments, args.maps, args.seeds):
         steps = args.queue.done_steps(run)
         mark = "done" if steps >= run.steps else ("part" if steps else "todo")
         print(f"{mark}  {steps:>9,d}/{run.steps:>9,d}  {run.name}")
+        if steps < run.steps:
+            to_go += 1
+            speed = speeds.get((run.map, run.algo))
+            hours += (run.steps - steps) / speed / 3600 if speed else 0.0
+            unmeasured += not speed
+    guess = f" and {unmeasured} on a map/algorithm not measured yet" if unmeasured else ""
+    print(f"{to_go} runs to go: about {hours:.1f} run-hours at the measured speeds{guess}")
+
+
+def _measured_speeds(queue: Queue) -> dict[tuple[str, str], float]:
+    """Median env steps per wall second of every logged run, by (map, algorithm)."""
+    seen: dict[tuple[str, str], list[float]] = {}
+    for run in _runs([]):
+        metrics = queue.run_dir(run) / "metrics.jsonl"
+        if not metrics.exists():
+            continue
+        rows = [json.loads(ln) for ln in metrics.read_text().splitlines()]
+        if (wall := _wall_seconds(rows)) > 0:
+            seen.setdefault((run.map, run.algo), []).append(rows[-1]["env_steps"] / wall)
+    return {key: float(np.median(v)) for key, v in seen.items()}
 
 
 def _last_progress(log: Path) -> str:

@@ -131,7 +131,12 @@ def test_list_defaults_to_every_experiment_and_names_an_unknown_one(
     monkeypatch.setattr(sys, "argv", [*root, "list", "--seeds", "0"])
     reproduce.main()
     lines = capsys.readouterr().out.splitlines()
-    assert len(lines) == len(reproduce._runs([], seeds=[0])) and lines[0].startswith("todo")
+    n = len(reproduce._runs([], seeds=[0]))
+    assert len(lines) == n + 1 and lines[0].startswith("todo")
+    assert lines[-1] == (
+        f"{n} runs to go: about 0.0 run-hours at the measured speeds"
+        f" and {n} on a map/algorithm not measured yet"
+    )
     monkeypatch.setattr(sys, "argv", [*root, "list", "nope"])
     with pytest.raises(SystemExit) as exit_:
         reproduce.main()
@@ -149,3 +154,22 @@ def test_milestones_quote_the_latest_test_before_each_budget_and_the_first_solve
         "test_win_at": {"200000": None, "300000": None, "500000": None},
         "first_solved_env_steps": None,
     }
+
+
+def test_list_estimates_what_is_left_from_the_speeds_logged_so_far(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    queue = reproduce.Queue(tmp_path, f"file://{tmp_path}/r")
+    (run,) = reproduce._runs(["benchmark"], maps=["5m_vs_6m"], seeds=[0])[:1]
+    queue.run_dir(run).mkdir(parents=True)
+    rows = [{"env_steps": s, "steps_per_s": 250.0} for s in (250_000, 500_000)]
+    (queue.run_dir(run) / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    args = argparse.Namespace(queue=queue, experiments=["benchmark", "outliers"])
+    reproduce.cmd_list(argparse.Namespace(**vars(args), maps=["5m_vs_6m"], seeds=[0]))
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == f"part    500,000/1,000,000  {run.name}"
+    # RODE's 500K + grow_k's 1M at 250 steps/s; QMIX has no speed on record yet.
+    assert lines[-1] == (
+        "3 runs to go: about 1.7 run-hours at the measured speeds"
+        " and 1 on a map/algorithm not measured yet"
+    )
