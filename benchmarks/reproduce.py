@@ -357,8 +357,10 @@ def cmd_report(args: argparse.Namespace) -> None:
             for row, r in zip(table, runs, strict=True):
                 row["zero_shot"] = _transfer(queue, r)
         (out / "runs.json").write_text(json.dumps(table, indent=1) + "\n")
-        (out / "summary.md").write_text(_markdown(table))
-        print(f"wrote {out / 'runs.json'} and {out / 'summary.md'}")
+        medians = _medians(table)
+        (out / "medians.json").write_text(json.dumps(medians, indent=1) + "\n")
+        (out / "summary.md").write_text(_markdown(table) + "\n" + _medians_markdown(medians))
+        print(f"wrote {out / 'runs.json'}, {out / 'medians.json'} and {out / 'summary.md'}")
 
 
 def _transfer(queue: Queue, run: Run) -> dict[str, dict]:
@@ -402,6 +404,48 @@ def _markdown(table: list[dict]) -> str:
         ]
         cells += [_cell(row.get(k)) for k in extra]
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _medians(table: list[dict]) -> list[dict]:
+    """Each variant's seeds in one row: the medians the README's comparisons quote."""
+    groups: dict[str, list[dict]] = {}
+    for row in table:
+        groups.setdefault(row["run"].rsplit("-s", 1)[0], []).append(row)
+    out = []
+    for variant, rows in groups.items():
+        at = {}
+        for m in MILESTONES:
+            reached = [
+                r["test_win_at"][str(m)] for r in rows if r["test_win_at"][str(m)] is not None
+            ]
+            at[str(m)] = float(np.median(reached)) if reached else None
+        # A seed that never got to SOLVED counts as never: the median is None if most did not.
+        solved = [r["first_solved_env_steps"] or float("inf") for r in rows]
+        first = float(np.median(solved))
+        finals = [r["test_win_rate"] for r in rows if r["test_win_rate"] is not None]
+        out.append(
+            {
+                "variant": variant,
+                "seeds": [r["seed"] for r in rows],
+                "env_steps": [r["env_steps"] for r in rows],
+                "test_win_at": at,
+                "first_solved_env_steps": None if first == float("inf") else int(first),
+                "last_test_win": float(np.median(finals)) if finals else None,
+            }
+        )
+    return out
+
+
+def _medians_markdown(medians: list[dict]) -> str:
+    marks = [f"win at {m // 1000}K" for m in MILESTONES]
+    head = ["variant (medians over seeds)", "seeds", *marks, f"first win >= {SOLVED}", "last win"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for g in medians:
+        cells = [g["variant"], ", ".join(map(str, g["seeds"]))]
+        cells += [_cell(g["test_win_at"][str(m)]) for m in MILESTONES]
+        cells += [_cell(g["first_solved_env_steps"]), _cell(g["last_test_win"])]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

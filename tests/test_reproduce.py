@@ -173,3 +173,27 @@ def test_list_estimates_what_is_left_from_the_speeds_logged_so_far(
         "3 runs to go: about 1.7 run-hours at the measured speeds"
         " and 1 on a map/algorithm not measured yet"
     )
+
+
+def test_medians_group_seeds_and_count_an_unsolved_seed_as_never() -> None:
+    def row(seed: int, at200: float | None, first: int | None, last: float) -> dict:
+        at = {"200000": at200, "300000": None, "500000": None}
+        return {
+            "run": f"benchmark-rode-3s_vs_5z-s{seed}",
+            "seed": seed,
+            "env_steps": 1000,
+            "test_win_at": at,
+            "first_solved_env_steps": first,
+            "test_win_rate": last,
+        }
+
+    table = [row(0, 0.2, 300_000, 1.0), row(1, 0.4, None, 0.5), row(2, None, 500_000, 0.9)]
+    (group,) = reproduce._medians(table)
+    assert group["variant"] == "benchmark-rode-3s_vs_5z" and group["seeds"] == [0, 1, 2]
+    assert group["test_win_at"] == {"200000": pytest.approx(0.3), "300000": None, "500000": None}
+    assert group["first_solved_env_steps"] == 500_000 and group["last_test_win"] == 0.9
+    (most_unsolved,) = reproduce._medians(table[1:2])
+    assert most_unsolved["first_solved_env_steps"] is None
+    assert "| benchmark-rode-3s_vs_5z | 0, 1, 2 | 0.300 | - | - | 500,000 | 0.900 |" in (
+        reproduce._medians_markdown([group])
+    )
