@@ -63,6 +63,9 @@ RESULTS = ROOT / "benchmarks" / "results" / "reproduce"
 RODE = str(ROOT / ".venv" / "bin" / "rode")
 SEEDS = (0, 1, 2)
 MILESTONES = (200_000, 300_000, 500_000)  # env steps at which reports quote the test win rate
+# Speeds for the run-hours estimate count from here: past t_e, where a long run spends its time
+# (the forward-model phase before it is slower, and the repr runs measure nothing else).
+SPEED_FROM = 100_000
 SOLVED = 0.9  # the test win rate whose first crossing measures sample efficiency
 KEEP_VERSIONS = 2  # registry versions kept per run once it exits (the latest plus one)
 STATUS_SECONDS = 60.0
@@ -230,18 +233,32 @@ def _runs(
 def cmd_list(args: argparse.Namespace) -> None:
     """Each run's progress, then what is left in run-hours at the speeds measured so far."""
     speeds = _measured_speeds(args.queue)
-    hours, to_go, unmeasured = 0.0, 0, 0
+    by_algo = {
+        algo: float(np.median([v for (_, a), v in speeds.items() if a == algo]))
+        for algo in {a for _, a in speeds}
+    }
+    measured, guessed, to_go, n_guessed, unknown = 0.0, 0.0, 0, 0, 0
     for run in _runs(args.experiments, args.maps, args.seeds):
         steps = args.queue.done_steps(run)
         mark = "done" if steps >= run.steps else ("part" if steps else "todo")
         print(f"{mark}  {steps:>9,d}/{run.steps:>9,d}  {run.name}")
-        if steps < run.steps:
-            to_go += 1
-            speed = speeds.get((run.map, run.algo))
-            hours += (run.steps - steps) / speed / 3600 if speed else 0.0
-            unmeasured += not speed
-    guess = f" and {unmeasured} on a map/algorithm not measured yet" if unmeasured else ""
-    print(f"{to_go} runs to go: about {hours:.1f} run-hours at the measured speeds{guess}")
+        if steps >= run.steps:
+            continue
+        to_go += 1
+        hours = (run.steps - steps) / 3600
+        if speed := speeds.get((run.map, run.algo)):
+            measured += hours / speed
+        elif speed := by_algo.get(run.algo):  # a map not measured yet: a guess
+            guessed, n_guessed = guessed + hours / speed, n_guessed + 1
+        else:
+            unknown += 1
+    line = f"{to_go} runs to go: about {measured + guessed:.1f} run-hours"
+    if n_guessed:
+        line += f" ({guessed:.1f} of them for {n_guessed} runs on maps not measured yet, at"
+        line += " their algorithm's median speed on the maps that are)"
+    if unknown:
+        line += f", and {unknown} runs of an algorithm not measured yet"
+    print(line)
 
 
 def _measured_speeds(queue: Queue) -> dict[tuple[str, str], float]:
@@ -252,8 +269,10 @@ def _measured_speeds(queue: Queue) -> dict[tuple[str, str], float]:
         if not metrics.exists():
             continue
         rows = [json.loads(ln) for ln in metrics.read_text().splitlines()]
-        if (wall := _wall_seconds(rows)) > 0:
-            seen.setdefault((run.map, run.algo), []).append(rows[-1]["env_steps"] / wall)
+        rows = [r for r in rows if r["env_steps"] > SPEED_FROM]
+        if rows and (wall := _wall_seconds(rows, start=SPEED_FROM)) > 0:
+            speed = (rows[-1]["env_steps"] - SPEED_FROM) / wall
+            seen.setdefault((run.map, run.algo), []).append(speed)
     return {key: float(np.median(v)) for key, v in seen.items()}
 
 
@@ -519,9 +538,9 @@ def _milestones(tests: list[dict]) -> dict[str, object]:
     return {"test_win_at": at, "first_solved_env_steps": first}
 
 
-def _wall_seconds(rows: list[dict]) -> float:
+def _wall_seconds(rows: list[dict], start: int = 0) -> float:
     """Training time from the logged rates (sums across resumes, excludes time stopped)."""
-    total, prev = 0.0, 0
+    total, prev = 0.0, start
     for r in rows:
         if r.get("steps_per_s"):
             total += (r["env_steps"] - prev) / r["steps_per_s"]

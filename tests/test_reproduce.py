@@ -133,9 +133,9 @@ def test_list_defaults_to_every_experiment_and_names_an_unknown_one(
     lines = capsys.readouterr().out.splitlines()
     n = len(reproduce._runs([], seeds=[0]))
     assert len(lines) == n + 1 and lines[0].startswith("todo")
-    assert lines[-1] == (
-        f"{n} runs to go: about 0.0 run-hours at the measured speeds"
-        f" and {n} on a map/algorithm not measured yet"
+    assert (
+        lines[-1]
+        == f"{n} runs to go: about 0.0 run-hours, and {n} runs of an algorithm not measured yet"
     )
     monkeypatch.setattr(sys, "argv", [*root, "list", "nope"])
     with pytest.raises(SystemExit) as exit_:
@@ -164,14 +164,16 @@ def test_list_estimates_what_is_left_from_the_speeds_logged_so_far(
     queue.run_dir(run).mkdir(parents=True)
     rows = [{"env_steps": s, "steps_per_s": 250.0} for s in (250_000, 500_000)]
     (queue.run_dir(run) / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-    args = argparse.Namespace(queue=queue, experiments=["benchmark", "outliers"])
-    reproduce.cmd_list(argparse.Namespace(**vars(args), maps=["5m_vs_6m"], seeds=[0]))
+    args = argparse.Namespace(queue=queue, experiments=["benchmark", "outliers"], seeds=[0])
+    reproduce.cmd_list(argparse.Namespace(**vars(args), maps=["5m_vs_6m", "3s_vs_5z"]))
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == f"part    500,000/1,000,000  {run.name}"
-    # RODE's 500K + grow_k's 1M at 250 steps/s; QMIX has no speed on record yet.
+    # 5m_vs_6m: RODE's 500K + grow_k's 1M at 250 steps/s; 3s_vs_5z RODE's 1M at the same
+    # speed, a guess; QMIX has no speed on record anywhere.
     assert lines[-1] == (
-        "3 runs to go: about 1.7 run-hours at the measured speeds"
-        " and 1 on a map/algorithm not measured yet"
+        "5 runs to go: about 2.8 run-hours (1.1 of them for 1 runs on maps not measured yet, at"
+        " their algorithm's median speed on the maps that are), and 2 runs of an algorithm"
+        " not measured yet"
     )
 
 
