@@ -369,7 +369,7 @@ def cmd_report(args: argparse.Namespace) -> None:
             print(f"{exp}: no runs yet")
             continue
         out = args.out / exp
-        dirs = [str(queue.run_dir(r)) for r in runs]
+        dirs = [str(queue.run_dir(r)) for r in _plotted(queue, runs)]
         subprocess.run([RODE, "plot", *dirs, "--out", str(out)], check=True, cwd=ROOT)
         table = [_summary(queue, r) for r in runs]
         if exp == "transfer":
@@ -380,6 +380,19 @@ def cmd_report(args: argparse.Namespace) -> None:
         (out / "medians.json").write_text(json.dumps(medians, indent=1) + "\n")
         (out / "summary.md").write_text(_markdown(table) + "\n" + _medians_markdown(medians))
         print(f"wrote {out / 'runs.json'}, {out / 'medians.json'} and {out / 'summary.md'}")
+
+
+def _plotted(queue: Queue, runs: list[Run]) -> list[Run]:
+    """The finished seeds of each variant, or its partial ones while none has finished: a
+    median curve stops where its shortest seed stops, so one fresh seed would cut it short."""
+    done = [r for r in runs if queue.done_steps(r) >= r.steps]
+    finished = {_variant(r.name) for r in done}
+    return [r for r in runs if r in done or _variant(r.name) not in finished]
+
+
+def _variant(run_name: str) -> str:
+    """A run's name without its seed: what its seeds share."""
+    return run_name.rsplit("-s", 1)[0]
 
 
 def _transfer(queue: Queue, run: Run) -> dict[str, dict]:
@@ -430,7 +443,7 @@ def _medians(table: list[dict]) -> list[dict]:
     """Each variant's seeds in one row: the medians the README's comparisons quote."""
     groups: dict[str, list[dict]] = {}
     for row in table:
-        groups.setdefault(row["run"].rsplit("-s", 1)[0], []).append(row)
+        groups.setdefault(_variant(row["run"]), []).append(row)
     out = []
     for variant, rows in groups.items():
         at = {}
@@ -439,18 +452,19 @@ def _medians(table: list[dict]) -> list[dict]:
                 r["test_win_at"][str(m)] for r in rows if r["test_win_at"][str(m)] is not None
             ]
             at[str(m)] = float(np.median(reached)) if reached else None
-        # A seed that never got to SOLVED counts as never: the median is None if most did not.
-        solved = [r["first_solved_env_steps"] or float("inf") for r in rows]
-        first = float(np.median(solved))
-        finals = [r["test_win_rate"] for r in rows if r["test_win_rate"] is not None]
+        # The first step at SOLVED and the final win are only known for runs at their budget;
+        # a finished seed that never got to SOLVED counts as never (None if most did not).
+        done = [r for r in rows if r["env_steps"] >= r["budget"]]
+        first = float(np.median([r["first_solved_env_steps"] or np.inf for r in done] or [np.inf]))
+        finals = [r["test_win_rate"] for r in done if r["test_win_rate"] is not None]
         out.append(
             {
                 "variant": variant,
                 "seeds": [r["seed"] for r in rows],
-                "env_steps": [r["env_steps"] for r in rows],
+                "finished_seeds": [r["seed"] for r in done],
                 "test_win_at": at,
-                "first_solved_env_steps": None if first == float("inf") else int(first),
-                "last_test_win": float(np.median(finals)) if finals else None,
+                "first_solved_env_steps": None if first == np.inf else int(first),
+                "final_test_win": float(np.median(finals)) if finals else None,
             }
         )
     return out
@@ -458,12 +472,14 @@ def _medians(table: list[dict]) -> list[dict]:
 
 def _medians_markdown(medians: list[dict]) -> str:
     marks = [f"win at {m // 1000}K" for m in MILESTONES]
-    head = ["variant (medians over seeds)", "seeds", *marks, f"first win >= {SOLVED}", "last win"]
+    head = ["variant (medians over seeds)", "seeds", *marks, "finished", f"first win >= {SOLVED}"]
+    head.append("final win")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for g in medians:
         cells = [g["variant"], ", ".join(map(str, g["seeds"]))]
         cells += [_cell(g["test_win_at"][str(m)]) for m in MILESTONES]
-        cells += [_cell(g["first_solved_env_steps"]), _cell(g["last_test_win"])]
+        cells.append(", ".join(map(str, g["finished_seeds"])) or "none")
+        cells += [_cell(g["first_solved_env_steps"]), _cell(g["final_test_win"])]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

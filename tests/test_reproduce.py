@@ -178,24 +178,45 @@ def test_list_estimates_what_is_left_from_the_speeds_logged_so_far(
 
 
 def test_medians_group_seeds_and_count_an_unsolved_seed_as_never() -> None:
-    def row(seed: int, at200: float | None, first: int | None, last: float) -> dict:
+    def row(seed: int, at200: float | None, first: int | None, last: float, steps: int) -> dict:
         at = {"200000": at200, "300000": None, "500000": None}
         return {
             "run": f"benchmark-rode-3s_vs_5z-s{seed}",
             "seed": seed,
-            "env_steps": 1000,
+            "env_steps": steps,
+            "budget": 1000,
             "test_win_at": at,
             "first_solved_env_steps": first,
             "test_win_rate": last,
         }
 
-    table = [row(0, 0.2, 300_000, 1.0), row(1, 0.4, None, 0.5), row(2, None, 500_000, 0.9)]
+    table = [
+        row(0, 0.2, 300_000, 1.0, 1000),
+        row(1, 0.4, None, 0.5, 1000),
+        row(2, None, 500_000, 0.9, 1000),
+        row(3, 0.0, None, 0.0, 10),  # stopped short: in the milestones, not in the final figures
+    ]
     (group,) = reproduce._medians(table)
-    assert group["variant"] == "benchmark-rode-3s_vs_5z" and group["seeds"] == [0, 1, 2]
-    assert group["test_win_at"] == {"200000": pytest.approx(0.3), "300000": None, "500000": None}
-    assert group["first_solved_env_steps"] == 500_000 and group["last_test_win"] == 0.9
+    assert group["variant"] == "benchmark-rode-3s_vs_5z" and group["seeds"] == [0, 1, 2, 3]
+    assert group["finished_seeds"] == [0, 1, 2]
+    assert group["test_win_at"] == {"200000": pytest.approx(0.2), "300000": None, "500000": None}
+    assert group["first_solved_env_steps"] == 500_000 and group["final_test_win"] == 0.9
     (most_unsolved,) = reproduce._medians(table[1:2])
     assert most_unsolved["first_solved_env_steps"] is None
-    assert "| benchmark-rode-3s_vs_5z | 0, 1, 2 | 0.300 | - | - | 500,000 | 0.900 |" in (
-        reproduce._medians_markdown([group])
+    (unfinished,) = reproduce._medians(table[3:])
+    assert unfinished["first_solved_env_steps"] is None and unfinished["final_test_win"] is None
+    assert (
+        "| benchmark-rode-3s_vs_5z | 0, 1, 2, 3 | 0.200 | - | - | 0, 1, 2 | 500,000 | 0.900 |"
+        in (reproduce._medians_markdown([group]))
     )
+
+
+def test_figures_leave_out_a_partial_seed_while_another_seed_has_finished(tmp_path: Path) -> None:
+    queue = reproduce.Queue(tmp_path, f"file://{tmp_path}/r")
+    runs = reproduce._runs(["benchmark"], maps=["3s_vs_5z"], seeds=[0, 1])  # rode, qmix x2
+    steps = {runs[0]: 1_000_000, runs[2]: 250_000, runs[3]: 250_000}  # qmix s0 not started
+    for run, n in steps.items():
+        queue.run_dir(run).mkdir(parents=True)
+        (queue.run_dir(run) / "metrics.jsonl").write_text(json.dumps({"env_steps": n}) + "\n")
+    # RODE: seed 0 finished, so seed 1 waits; QMIX: seed 1 is all there is, so it is shown.
+    assert reproduce._plotted(queue, list(steps)) == [runs[0], runs[3]]
