@@ -67,6 +67,8 @@ MILESTONES = (200_000, 300_000, 500_000)  # env steps at which reports quote the
 # (the forward-model phase before it is slower, and the repr runs measure nothing else).
 SPEED_FROM = 100_000
 SOLVED = 0.9  # the test win rate whose first crossing measures sample efficiency
+WIN_AT_HEADS = tuple(f"win at {m // 1000}K" for m in MILESTONES)
+SOLVED_HEAD = f"first win >= {SOLVED}"
 KEEP_VERSIONS = 2  # registry versions kept per run once it exits (the latest plus one)
 STATUS_SECONDS = 60.0
 
@@ -314,8 +316,7 @@ def _drive(
     stopping: Callable[[], bool],
 ) -> None:
     """Keep ``--parallel`` children busy until the grid is done or it is time to stop."""
-    active: dict[subprocess.Popen, Run] = {}
-    locks: dict[subprocess.Popen, TextIO] = {}
+    active: dict[subprocess.Popen, tuple[Run, TextIO]] = {}  # each child's run and lock
     told: set[subprocess.Popen] = set()  # a second SIGTERM would kill a child mid-save
     last_status = 0.0
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -341,16 +342,16 @@ def _drive(
                 child = subprocess.Popen(
                     cmd, stdout=log, stderr=log, env=env, cwd=ROOT, pass_fds=(lock.fileno(),)
                 )
-            active[child], locks[child] = run, lock
+            active[child] = (run, lock)
         time.sleep(2.0)
         for proc in [p for p in active if p.poll() is not None]:
-            run = active.pop(proc)
+            run, lock = active.pop(proc)
             queue.keep_for_later(run)
-            locks.pop(proc).close()  # only once resume/ is written
+            lock.close()  # only once resume/ is written
             steps = queue.done_steps(run)
             print(f"exit {proc.returncode} {run.name} at {steps:,d} steps", flush=True)
         if time.time() - last_status > STATUS_SECONDS and active:
-            for run in active.values():
+            for run, _ in active.values():
                 log = queue.run_dir(run) / "train.log"
                 print(f"  {run.name}: {_last_progress(log)}", flush=True)
             last_status = time.time()
@@ -369,9 +370,9 @@ def cmd_report(args: argparse.Namespace) -> None:
             print(f"{exp}: no runs yet")
             continue
         out = args.out / exp
-        dirs = [str(queue.run_dir(r)) for r in _plotted(queue, runs)]
-        subprocess.run([RODE, "plot", *dirs, "--out", str(out)], check=True, cwd=ROOT)
         table = [_summary(queue, r) for r in runs]
+        dirs = [str(queue.run_dir(r)) for r in _plotted(runs, table)]
+        subprocess.run([RODE, "plot", *dirs, "--out", str(out)], check=True, cwd=ROOT)
         if exp == "transfer":
             for row, r in zip(table, runs, strict=True):
                 row["zero_shot"] = _transfer(queue, r)
@@ -382,12 +383,16 @@ def cmd_report(args: argparse.Namespace) -> None:
         print(f"wrote {out / 'runs.json'}, {out / 'medians.json'} and {out / 'summary.md'}")
 
 
-def _plotted(queue: Queue, runs: list[Run]) -> list[Run]:
+def _plotted(runs: list[Run], table: list[dict]) -> list[Run]:
     """The finished seeds of each variant, or its partial ones while none has finished: a
     median curve stops where its shortest seed stops, so one fresh seed would cut it short."""
-    done = [r for r in runs if queue.done_steps(r) >= r.steps]
-    finished = {_variant(r.name) for r in done}
-    return [r for r in runs if r in done or _variant(r.name) not in finished]
+    done = {row["run"] for row in table if _finished(row)}
+    finished = {_variant(name) for name in done}
+    return [r for r in runs if r.name in done or _variant(r.name) not in finished]
+
+
+def _finished(row: dict) -> bool:
+    return row["env_steps"] >= row["budget"]
 
 
 def _variant(run_name: str) -> str:
@@ -418,25 +423,16 @@ def _markdown(table: list[dict]) -> str:
         )
         if any(k in row for row in table)
     ]
-    marks = [f"win at {m // 1000}K" for m in MILESTONES]
-    head = ["run", "seed", "env steps", "budget", *marks, f"first win >= {SOLVED}", "test win"]
-    head += ["wall h", *extra]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    head = ["run", "seed", "env steps", "budget", *WIN_AT_HEADS, SOLVED_HEAD, "test win", "wall h"]
+    head += extra
+    rows = []
     for row in table:
-        win = row["test_win_rate"]
-        cells = [
-            row["run"],
-            row["seed"],
-            f"{row['env_steps']:,d}",
-            f"{row['budget']:,d}",
-            *(_cell(row["test_win_at"][str(m)]) for m in MILESTONES),
-            _cell(row["first_solved_env_steps"]),
-            _cell(win),
-            row["wall_hours"],
-        ]
-        cells += [_cell(row.get(k)) for k in extra]
-        lines.append("| " + " | ".join(str(c) for c in cells) + " |")
-    return "\n".join(lines) + "\n"
+        cells = [row["run"], row["seed"], _cell(row["env_steps"]), _cell(row["budget"])]
+        cells += [_cell(row["test_win_at"][str(m)]) for m in MILESTONES]
+        cells += [_cell(row[k]) for k in ("first_solved_env_steps", "test_win_rate")]
+        cells += [row["wall_hours"], *(_cell(row.get(k)) for k in extra)]
+        rows.append(cells)
+    return _table(head, rows)
 
 
 def _medians(table: list[dict]) -> list[dict]:
@@ -454,7 +450,7 @@ def _medians(table: list[dict]) -> list[dict]:
             at[str(m)] = float(np.median(reached)) if reached else None
         # The first step at SOLVED and the final win are only known for runs at their budget;
         # a finished seed that never got to SOLVED counts as never (None if most did not).
-        done = [r for r in rows if r["env_steps"] >= r["budget"]]
+        done = [r for r in rows if _finished(r)]
         first = float(np.median([r["first_solved_env_steps"] or np.inf for r in done] or [np.inf]))
         finals = [r["test_win_rate"] for r in done if r["test_win_rate"] is not None]
         out.append(
@@ -471,17 +467,21 @@ def _medians(table: list[dict]) -> list[dict]:
 
 
 def _medians_markdown(medians: list[dict]) -> str:
-    marks = [f"win at {m // 1000}K" for m in MILESTONES]
-    head = ["variant (medians over seeds)", "seeds", *marks, "finished", f"first win >= {SOLVED}"]
+    head = ["variant (medians over seeds)", "seeds", *WIN_AT_HEADS, "finished", SOLVED_HEAD]
     head.append("final win")
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    rows = []
     for g in medians:
         cells = [g["variant"], ", ".join(map(str, g["seeds"]))]
         cells += [_cell(g["test_win_at"][str(m)]) for m in MILESTONES]
         cells.append(", ".join(map(str, g["finished_seeds"])) or "none")
         cells += [_cell(g["first_solved_env_steps"]), _cell(g["final_test_win"])]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+        rows.append(cells)
+    return _table(head, rows)
+
+
+def _table(head: list[str], rows: list[list[object]]) -> str:
+    lines = [head, ["---"] * len(head), *rows]
+    return "\n".join("| " + " | ".join(str(c) for c in cells) + " |" for cells in lines) + "\n"
 
 
 def _cell(value: object) -> str:

@@ -211,12 +211,9 @@ def test_medians_group_seeds_and_count_an_unsolved_seed_as_never() -> None:
     )
 
 
-def test_figures_leave_out_a_partial_seed_while_another_seed_has_finished(tmp_path: Path) -> None:
-    queue = reproduce.Queue(tmp_path, f"file://{tmp_path}/r")
+def test_figures_leave_out_a_partial_seed_while_another_seed_has_finished() -> None:
     runs = reproduce._runs(["benchmark"], maps=["3s_vs_5z"], seeds=[0, 1])  # rode, qmix x2
     steps = {runs[0]: 1_000_000, runs[2]: 250_000, runs[3]: 250_000}  # qmix s0 not started
-    for run, n in steps.items():
-        queue.run_dir(run).mkdir(parents=True)
-        (queue.run_dir(run) / "metrics.jsonl").write_text(json.dumps({"env_steps": n}) + "\n")
+    table = [{"run": r.name, "env_steps": n, "budget": r.steps} for r, n in steps.items()]
     # RODE: seed 0 finished, so seed 1 waits; QMIX: seed 1 is all there is, so it is shown.
-    assert reproduce._plotted(queue, list(steps)) == [runs[0], runs[3]]
+    assert reproduce._plotted(list(steps), table) == [runs[0], runs[3]]
