@@ -247,11 +247,11 @@ def cmd_list(args: argparse.Namespace) -> None:
         if steps >= run.steps:
             continue
         to_go += 1
-        hours = (run.steps - steps) / 3600
+        left = run.steps - steps
         if speed := speeds.get((run.map, run.algo)):
-            measured += hours / speed
+            measured += left / speed / 3600
         elif speed := by_algo.get(run.algo):  # a map not measured yet: a guess
-            guessed, n_guessed = guessed + hours / speed, n_guessed + 1
+            guessed, n_guessed = guessed + left / speed / 3600, n_guessed + 1
         else:
             unknown += 1
     line = f"{to_go} runs to go: about {measured + guessed:.1f} run-hours"
@@ -467,8 +467,14 @@ def _medians(table: list[dict]) -> list[dict]:
 
 
 def _medians_markdown(medians: list[dict]) -> str:
-    head = ["variant (medians over seeds)", "seeds", *WIN_AT_HEADS, "finished", SOLVED_HEAD]
-    head.append("final win")
+    head = [
+        "variant (medians over seeds)",
+        "seeds",
+        *WIN_AT_HEADS,
+        "finished",
+        SOLVED_HEAD,
+        "final win",
+    ]
     rows = []
     for g in medians:
         cells = [g["variant"], ", ".join(map(str, g["seeds"]))]
