@@ -23,7 +23,7 @@ runs to the full budget.
 Experiments (issue 7; paper sections 4.1-4.3 and appendix D):
   repr        action representations at t_e=50K on 4 maps, 3 seeds (ARI of attack clusters)
   benchmark   RODE vs QMIX, 1M steps, the five hard and super-hard maps, 3 seeds
-  vdn         VDN on the same maps and budget
+  vdn         VDN on the same maps and budget, reported beside the benchmark's runs
   easy        RODE, QMIX, VDN on the easy maps 2s3z and 3s5z
   ablation    full/random spaces, no action representations, both; two super-hard maps
   interval    role interval c in {3, 5, 7} on 3s_vs_5z
@@ -129,7 +129,12 @@ def _rode(map_name: str, seed: int, ablation: str = "none", interval: int = 5) -
 EXPERIMENTS: dict[str, list[Run]] = {
     "repr": _grid("repr", REPR_MAPS, ("rode",), 50_000),
     "benchmark": _grid("benchmark", HARD + SUPER_HARD, ("rode", "qmix"), 1_000_000),
-    "vdn": _grid("vdn", HARD + SUPER_HARD, ("vdn",), 1_000_000),
+    "vdn": [  # beside the benchmark's RODE and QMIX runs (shared), for one three-way report
+        Run("vdn" if a == "vdn" else "benchmark", m, a, s, 1_000_000)
+        for s in SEEDS
+        for m in HARD + SUPER_HARD
+        for a in ("rode", "qmix", "vdn")
+    ],
     "easy": _grid("easy", EASY, ("rode", "qmix", "vdn"), 1_000_000),
     "ablation": [
         _rode(m, s, ablation=a) for s in SEEDS for m in ABLATION_MAPS for a in ("none", *ABLATIONS)
