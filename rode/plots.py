@@ -91,6 +91,11 @@ def plot_action_representations(
     plt.close(fig)
 
 
+def _colours(keys: list[str]) -> dict[str, Any]:
+    """One colour per key for every panel of a figure, so a legend reads the same in each."""
+    return {k: plt.get_cmap("tab10")(i % 10) for i, k in enumerate(keys)}
+
+
 def _panel_grid(n: int, width: float, height: float) -> tuple[Any, list[plt.Axes]]:
     """n panels, at most three per row."""
     cols = min(n, 3)
@@ -107,11 +112,12 @@ def plot_seed_curves(maps: dict[str, dict[str, dict[str, list[float]]]], out: st
 
     ``maps[map][label]`` holds equal-length ``steps``, ``median``, ``q25`` and ``q75``.
     """
+    colour = _colours(sorted({label for curves in maps.values() for label in curves}))
     fig, axes = _panel_grid(len(maps), 4.5, 3.4)
     for ax, (map_name, curves) in zip(axes, sorted(maps.items()), strict=True):
         for label, c in sorted(curves.items()):
-            (line,) = ax.plot(c["steps"], c["median"], label=label)
-            ax.fill_between(c["steps"], c["q25"], c["q75"], color=line.get_color(), alpha=0.25)
+            ax.plot(c["steps"], c["median"], label=label, color=colour[label])
+            ax.fill_between(c["steps"], c["q25"], c["q75"], color=colour[label], alpha=0.25)
         ax.set_title(map_name)
         ax.set_xlabel("env steps")
         ax.set_ylabel("test win rate")
@@ -128,7 +134,7 @@ def plot_action_panels(panels: list[dict[str, Any]], out: str | Path) -> None:
     (the paper's action-representation figure). Each panel has ``title``, ``xy``, ``labels``.
     """
     types = sorted({t for p in panels for label in p["labels"] if (t := target_type(label))})
-    colour = {t: plt.get_cmap("tab10")(i % 10) for i, t in enumerate(types)}
+    colour = _colours(types)
     fig, axes = _panel_grid(len(panels), 4.5, 4.0)
     for ax, panel in zip(axes, panels, strict=True):
         xy = np.asarray(panel["xy"], dtype=float)

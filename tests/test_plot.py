@@ -107,6 +107,25 @@ def test_seed_band_aligns_grids_on_the_common_range() -> None:
     assert band["q75"][2] == pytest.approx(0.35)
 
 
+def test_a_label_keeps_its_colour_in_every_panel(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import matplotlib.pyplot as plt
+
+    from rode import plots
+
+    monkeypatch.setattr(plots.plt, "close", lambda fig: None)  # keep the figure to read it
+    curve = {"steps": [0, 1], "median": [0.0, 1.0], "q25": [0.0, 0.5], "q75": [0.0, 1.0]}
+    maps = {"2s3z": {"qmix": curve, "rode": curve}, "3s5z": {"rode": curve}}
+    plots.plot_seed_curves(maps, tmp_path / "curves.png")
+    both, rode_only = plt.gcf().axes
+    colours = [
+        {ln.get_label(): ln.get_color() for ln in ax.get_lines()} for ax in (both, rode_only)
+    ]
+    plt.close("all")
+    assert colours[0]["rode"] == colours[1]["rode"] != colours[0]["qmix"]
+
+
 def test_curve_labels() -> None:
     runs = [
         run_info("a", config={"role_interval": 5}),
