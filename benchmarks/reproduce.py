@@ -114,9 +114,21 @@ class Run:
         return "-".join([*parts, self.map.replace("/", "-"), f"s{self.seed}"])
 
 
-def _grid(exp: str, maps: tuple[str, ...], algos: tuple[str, ...], steps: int) -> list[Run]:
-    """Seed-major, so a partial pass has every map and algorithm at seed 0 first."""
-    return [Run(exp, m, a, s, steps) for s in SEEDS for m in maps for a in algos]
+def _grid(
+    exp: str,
+    maps: tuple[str, ...],
+    algos: tuple[str, ...],
+    steps: int,
+    shared: tuple[str, ...] = (),
+) -> list[Run]:
+    """Seed-major, so a partial pass has every map and algorithm at seed 0 first. ``shared``
+    algorithms are the benchmark's own runs, trained once and reported beside this grid's."""
+    return [
+        Run("benchmark" if a in shared else exp, m, a, s, steps)
+        for s in SEEDS
+        for m in maps
+        for a in (*shared, *algos)
+    ]
 
 
 def _rode(map_name: str, seed: int, ablation: str = "none", interval: int = 5) -> Run:
@@ -129,12 +141,7 @@ def _rode(map_name: str, seed: int, ablation: str = "none", interval: int = 5) -
 EXPERIMENTS: dict[str, list[Run]] = {
     "repr": _grid("repr", REPR_MAPS, ("rode",), 50_000),
     "benchmark": _grid("benchmark", HARD + SUPER_HARD, ("rode", "qmix"), 1_000_000),
-    "vdn": [  # beside the benchmark's RODE and QMIX runs (shared), for one three-way report
-        Run("vdn" if a == "vdn" else "benchmark", m, a, s, 1_000_000)
-        for s in SEEDS
-        for m in HARD + SUPER_HARD
-        for a in ("rode", "qmix", "vdn")
-    ],
+    "vdn": _grid("vdn", HARD + SUPER_HARD, ("vdn",), 1_000_000, shared=("rode", "qmix")),
     "easy": _grid("easy", EASY, ("rode", "qmix", "vdn"), 1_000_000),
     "ablation": [
         _rode(m, s, ablation=a) for s in SEEDS for m in ABLATION_MAPS for a in ("none", *ABLATIONS)
