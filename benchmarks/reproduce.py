@@ -25,7 +25,7 @@ Experiments (issue 7; paper sections 4.1-4.3 and appendix D):
   benchmark   RODE vs QMIX, 1M steps, the five hard and super-hard maps, 3 seeds
   vdn         VDN on the same maps and budget, reported beside the benchmark's runs
   easy        RODE, QMIX, VDN on the easy maps 2s3z and 3s5z
-  ablation    full/random spaces, no action representations, both; two super-hard maps
+  ablation    full/random spaces, no action representations, both; two super-hard maps (+ QMIX)
   interval    role interval c in {3, 5, 7} on 3s_vs_5z
   transfer    RODE on corridor with fixed-size observations, for zero-shot corridor_2x/3x
   outliers    RODE with outlier_rule=grow_k against the paper's rule, 5m_vs_6m and 3s5z_vs_3s6z
@@ -143,8 +143,15 @@ EXPERIMENTS: dict[str, list[Run]] = {
     "benchmark": _grid("benchmark", HARD + SUPER_HARD, ("rode", "qmix"), 1_000_000),
     "vdn": _grid("vdn", HARD + SUPER_HARD, ("vdn",), 1_000_000, shared=("rode", "qmix")),
     "easy": _grid("easy", EASY, ("rode", "qmix", "vdn"), 1_000_000),
+    # The paper's ablation figure has QMIX beside the variants: the benchmark's QMIX runs.
     "ablation": [
-        _rode(m, s, ablation=a) for s in SEEDS for m in ABLATION_MAPS for a in ("none", *ABLATIONS)
+        run
+        for s in SEEDS
+        for m in ABLATION_MAPS
+        for run in (
+            *(_rode(m, s, ablation=a) for a in ("none", *ABLATIONS)),
+            Run("benchmark", m, "qmix", s, 1_000_000),
+        )
     ],
     "interval": [_rode("3s_vs_5z", s, interval=c) for s in SEEDS for c in (3, 5, 7)],
     "outliers": [

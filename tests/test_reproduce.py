@@ -34,9 +34,9 @@ def test_every_grid_run_is_a_valid_config_with_a_unique_name() -> None:
 def test_grids_share_the_benchmark_runs_as_their_baseline() -> None:
     benchmark = set(reproduce.EXPERIMENTS["benchmark"])
     c5 = [r for r in reproduce.EXPERIMENTS["interval"] if r.exp == "benchmark"]
-    baseline = [r for r in reproduce.EXPERIMENTS["ablation"] if r.ablation == "none"]
+    baseline = [r for r in reproduce.EXPERIMENTS["ablation"] if r.exp == "benchmark"]
     beside_vdn = [r for r in reproduce.EXPERIMENTS["vdn"] if r.algo != "vdn"]
-    assert len(c5) == 3 and len(baseline) == 6 and len(beside_vdn) == len(benchmark)
+    assert len(c5) == 3 and len(baseline) == 12 and len(beside_vdn) == len(benchmark)
     assert set(c5 + baseline + beside_vdn) <= benchmark
     both = reproduce._runs(["benchmark", "interval"])
     assert len(both) == len(set(both)) == len(benchmark) + 6  # c=3 and c=7 runs only added
