@@ -68,6 +68,10 @@ MILESTONES = (200_000, 300_000, 500_000)  # env steps at which reports quote the
 SPEED_FROM = 100_000
 SOLVED = 0.9  # the test win rate whose first crossing measures sample efficiency
 WIN_AT_HEADS = tuple(f"win at {m // 1000}K" for m in MILESTONES)
+# Reports also average the tests in (400K, 500K], the first pass's last 100K: one test of one
+# seed swings by 0.3 between evaluations there, the mean of ten moves far less.
+MEAN_WINDOW = (400_000, 500_000)
+WINDOW_HEAD = f"mean win {MEAN_WINDOW[0] // 1000}-{MEAN_WINDOW[1] // 1000}K"
 SOLVED_HEAD = f"first win >= {SOLVED}"
 KEEP_VERSIONS = 2  # registry versions kept per run once it exits (the latest plus one)
 STATUS_SECONDS = 60.0
@@ -442,13 +446,15 @@ def _markdown(table: list[dict]) -> str:
         )
         if any(k in row for row in table)
     ]
-    head = ["run", "seed", "env steps", "budget", *WIN_AT_HEADS, SOLVED_HEAD, "test win", "wall h"]
+    head = ["run", "seed", "env steps", "budget", *WIN_AT_HEADS, WINDOW_HEAD, SOLVED_HEAD]
+    head += ["test win", "wall h"]
     head += extra
     rows = []
     for row in table:
         cells = [row["run"], row["seed"], _cell(row["env_steps"]), _cell(row["budget"])]
         cells += [_cell(row["test_win_at"][str(m)]) for m in MILESTONES]
-        cells += [_cell(row[k]) for k in ("first_solved_env_steps", "test_win_rate")]
+        cells += [_cell(row[k]) for k in ("test_win_window_mean", "first_solved_env_steps")]
+        cells.append(_cell(row["test_win_rate"]))
         cells += [row["wall_hours"], *(_cell(row.get(k)) for k in extra)]
         rows.append(cells)
     return _table(head, rows)
@@ -467,6 +473,7 @@ def _medians(table: list[dict]) -> list[dict]:
                 r["test_win_at"][str(m)] for r in rows if r["test_win_at"][str(m)] is not None
             ]
             at[str(m)] = float(np.median(reached)) if reached else None
+        means = [r["test_win_window_mean"] for r in rows if r["test_win_window_mean"] is not None]
         # The first step at SOLVED and the final win are only known for runs at their budget;
         # a finished seed that never got to SOLVED counts as never (None if most did not).
         done = [r for r in rows if _finished(r)]
@@ -478,6 +485,7 @@ def _medians(table: list[dict]) -> list[dict]:
                 "seeds": [r["seed"] for r in rows],
                 "finished_seeds": [r["seed"] for r in done],
                 "test_win_at": at,
+                "test_win_window_mean": float(np.median(means)) if means else None,
                 "first_solved_env_steps": None if first == np.inf else int(first),
                 "final_test_win": float(np.median(finals)) if finals else None,
             }
@@ -490,6 +498,7 @@ def _medians_markdown(medians: list[dict]) -> str:
         "variant (medians over seeds)",
         "seeds",
         *WIN_AT_HEADS,
+        WINDOW_HEAD,
         "finished",
         SOLVED_HEAD,
         "final win",
@@ -498,6 +507,7 @@ def _medians_markdown(medians: list[dict]) -> str:
     for g in medians:
         cells = [g["variant"], ", ".join(map(str, g["seeds"]))]
         cells += [_cell(g["test_win_at"][str(m)]) for m in MILESTONES]
+        cells.append(_cell(g["test_win_window_mean"]))
         cells.append(", ".join(map(str, g["finished_seeds"])) or "none")
         cells += [_cell(g["first_solved_env_steps"]), _cell(g["final_test_win"])]
         rows.append(cells)
@@ -575,8 +585,11 @@ def _milestones(tests: list[dict]) -> dict[str, object]:
         # The latest test at or before m, and only where the run got that far.
         before = [w for step, w in wins if step <= m]
         at[str(m)] = before[-1] if before and wins[-1][0] >= m else None
+    lo, hi = MEAN_WINDOW
+    window = [w for step, w in wins if lo < step <= hi]
+    mean = float(np.mean(window)) if window and wins[-1][0] >= hi else None
     first = next((step for step, w in wins if w >= SOLVED), None)
-    return {"test_win_at": at, "first_solved_env_steps": first}
+    return {"test_win_at": at, "test_win_window_mean": mean, "first_solved_env_steps": first}
 
 
 def _wall_seconds(rows: list[dict], start: int = 0) -> float:

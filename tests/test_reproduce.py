@@ -152,10 +152,18 @@ def test_milestones_quote_the_latest_test_before_each_budget_and_the_first_solve
     # 500K is past the last test: the run did not get there, so no number is quoted for it.
     assert got["test_win_at"] == {"200000": 0.5, "300000": 0.8, "500000": None}
     assert got["first_solved_env_steps"] == 210_000
+    # Nor a window mean: the run stopped inside (400K, 500K].
+    assert got["test_win_window_mean"] is None
     assert reproduce._milestones(tests[:2]) == {
         "test_win_at": {"200000": None, "300000": None, "500000": None},
+        "test_win_window_mean": None,
         "first_solved_env_steps": None,
     }
+    # The tests after 400K up to 500K are averaged; 400K itself and 510K are outside.
+    later = [(450_000, 0.25), (500_000, 0.75), (510_000, 0.0)]
+    tests += [{"env_steps": s, "test_battle_won_mean": w} for s, w in later]
+    got = reproduce._milestones(tests)
+    assert got["test_win_at"]["500000"] == 0.75 and got["test_win_window_mean"] == 0.5
 
 
 def test_list_estimates_what_is_left_from_the_speeds_logged_so_far(
@@ -182,12 +190,14 @@ def test_list_estimates_what_is_left_from_the_speeds_logged_so_far(
 def test_medians_group_seeds_and_count_an_unsolved_seed_as_never() -> None:
     def row(seed: int, at200: float | None, first: int | None, last: float, steps: int) -> dict:
         at = {"200000": at200, "300000": None, "500000": None}
+        window = None if at200 is None else at200 + 0.1
         return {
             "run": f"benchmark-rode-3s_vs_5z-s{seed}",
             "seed": seed,
             "env_steps": steps,
             "budget": 1000,
             "test_win_at": at,
+            "test_win_window_mean": window,
             "first_solved_env_steps": first,
             "test_win_rate": last,
         }
@@ -202,14 +212,15 @@ def test_medians_group_seeds_and_count_an_unsolved_seed_as_never() -> None:
     assert group["variant"] == "benchmark-rode-3s_vs_5z" and group["seeds"] == [0, 1, 2, 3]
     assert group["finished_seeds"] == [0, 1, 2]
     assert group["test_win_at"] == {"200000": pytest.approx(0.2), "300000": None, "500000": None}
+    assert group["test_win_window_mean"] == pytest.approx(0.3)  # median of 0.3, 0.5, 0.1
     assert group["first_solved_env_steps"] == 500_000 and group["final_test_win"] == 0.9
     (most_unsolved,) = reproduce._medians(table[1:2])
     assert most_unsolved["first_solved_env_steps"] is None
     (unfinished,) = reproduce._medians(table[3:])
     assert unfinished["first_solved_env_steps"] is None and unfinished["final_test_win"] is None
     assert (
-        "| benchmark-rode-3s_vs_5z | 0, 1, 2, 3 | 0.200 | - | - | 0, 1, 2 | 500,000 | 0.900 |"
-        in (reproduce._medians_markdown([group]))
+        "| benchmark-rode-3s_vs_5z | 0, 1, 2, 3 | 0.200 | - | - | 0.300 | 0, 1, 2 | 500,000 |"
+        " 0.900 |" in (reproduce._medians_markdown([group]))
     )
 
 
