@@ -6,7 +6,8 @@ Read top to bottom, the update is the paper's section 2:
   3. role TD (Eq. 4):  y = sum_{t'<c} r_{t+t'} + gamma * Qbar^beta_tot(s_{t+c}, argmax_rho' Q^beta);
   4. one RMSprop step over everything but the forward model, which has its own.
 Roles are the ones stored in the batch; the learner never re-selects them. Both trajectory
-encoders are unrolled over the whole (batch-longest) sequence at once.
+encoders are unrolled over whole sequences at once, in groups of episodes of similar length
+(``length_groups``), so a batch with one timed-out episode is not all padded to its length.
 """
 
 from __future__ import annotations
@@ -46,11 +47,55 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp(min=1)
 
 
-def unroll(encoder: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """Encoder outputs for inputs [B, T, n, in] as [B, T, n, H], agents folded into the batch."""
+Group = tuple[torch.Tensor, int]  # episode indices into the batch, and the steps they need
+
+
+def length_groups(steps: torch.Tensor, max_groups: int) -> list[Group]:
+    """At most ``max_groups`` groups of episodes, each padded only to its own longest.
+
+    The cut of the length-sorted batch that leaves the fewest padded steps (a small dynamic
+    program over the distinct lengths). Uniform sampling on corridor gives batches where a few
+    episodes run to the 400-step limit and most end near 35: padded to the longest, 78% of the
+    unrolled steps would be padding.
+    """
+    values, counts = torch.unique(steps, return_counts=True)  # sorted
+    u, before = values.tolist(), [0, *np.cumsum(counts.tolist()).tolist()]
+    m, k = len(u), min(max_groups, len(u))
+    # cost[g][j]: fewest padded steps for the j shortest lengths in g groups; cut: the last start
+    cost = [[0.0] + [float("inf")] * m] + [[float("inf")] * (m + 1) for _ in range(k)]
+    cut = [[0] * (m + 1) for _ in range(k + 1)]
+    for g in range(1, k + 1):
+        for j in range(g, m + 1):
+            for i in range(g - 1, j):
+                total = cost[g - 1][i] + (before[j] - before[i]) * u[j - 1]
+                if total < cost[g][j]:
+                    cost[g][j], cut[g][j] = total, i
+    groups, j = [], m
+    for g in range(k, 0, -1):
+        i = cut[g][j]
+        members = (steps > (u[i - 1] if i else 0)) & (steps <= u[j - 1])
+        groups.append((members.nonzero().squeeze(1), u[j - 1]))
+        j = i
+    return groups
+
+
+def unroll(
+    encoder: torch.nn.Module, x: torch.Tensor, groups: list[Group] | None = None
+) -> torch.Tensor:
+    """Encoder outputs for inputs [B, T, n, in] as [B, T, n, H], agents folded into the batch.
+
+    Each of ``groups`` is unrolled only as far as it needs; its later steps come out as zeros,
+    which every loss masks. The encoders are causal, so the steps kept are exactly what one
+    unroll of the whole batch gives.
+    """
     b, t, n, _ = x.shape
-    out = encoder.unroll(x.transpose(1, 2).reshape(b * n, t, -1))
-    return out.view(b, n, t, -1).transpose(1, 2)
+    parts, order = [], []
+    for idx, steps in groups or [(torch.arange(b, device=x.device), t)]:
+        xg = x[idx, :steps].transpose(1, 2).reshape(len(idx) * n, steps, -1)
+        out = encoder.unroll(xg).view(len(idx), n, steps, -1).transpose(1, 2)
+        parts.append(F.pad(out, (0, 0, 0, 0, 0, t - steps)))
+        order.append(idx)
+    return torch.cat(parts)[torch.cat(order).argsort()]
 
 
 def gather_time(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -67,6 +112,10 @@ def block_sums(x: torch.Tensor, c: int, weights: torch.Tensor | None = None) -> 
 
 
 class Learner:
+    # More groups pad less but unroll in smaller pieces; 1 pads to the batch's longest, as the
+    # authors' code does. 4 takes a corridor-like update 2.4x faster than 1 (benchmarks/README).
+    max_length_groups = 4
+
     def __init__(
         self,
         spec: EnvSpec,
@@ -174,18 +223,20 @@ class Learner:
 
     # -- TD losses -----------------------------------------------------------------------------
 
-    def _encode(self, encoder: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
+    def _encode(
+        self, encoder: torch.nn.Module, x: torch.Tensor, groups: list[Group]
+    ) -> torch.Tensor:
         """Hidden states for the whole sequence; a hook so benchmarks can swap in a loop."""
-        return unroll(encoder, x)
+        return unroll(encoder, x, groups)
 
-    def _unroll_all(self, nets: RodeNetworks, x: torch.Tensor) -> Hidden:
+    def _unroll_all(self, nets: RodeNetworks, x: torch.Tensor, groups: list[Group]) -> Hidden:
         """Both trajectory encoders of ``nets`` over the whole sequence [B, T+1, n, H]."""
-        role = self._encode(nets.role_encoder, x) if self.config.uses_roles else None
-        return Hidden(self._encode(nets.policy_encoder, x), role)
+        role = self._encode(nets.role_encoder, x, groups) if self.config.uses_roles else None
+        return Hidden(self._encode(nets.policy_encoder, x, groups), role)
 
     @torch.no_grad()
-    def _target_hidden(self, x: torch.Tensor) -> Hidden:
-        return self._unroll_all(self.target, x)
+    def _target_hidden(self, x: torch.Tensor, groups: list[Group]) -> Hidden:
+        return self._unroll_all(self.target, x, groups)
 
     def _action_td(self, b: Batch, h: Hidden, h_tgt: Hidden) -> tuple[torch.Tensor, torch.Tensor]:
         """Eq. 6 with double Q; the target max is over A_{role at t+1} AND the env mask."""
@@ -236,21 +287,26 @@ class Learner:
         q_tot = net.role_mixer(q_taken, b.state[:, starts])
         return masked_mean((q_tot - y).pow(2), valid)
 
+    def td_losses(self, b: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The loss of steps 2-3 (action TD, plus role TD with roles) and the figures to log."""
+        x = self.networks.inputs(b.obs, one_hot_last_actions(b.actions, self.spec.n_actions))
+        groups = length_groups(b.lengths + 1, self.max_length_groups)  # obs steps: length + 1
+        h, h_tgt = self._unroll_all(self.networks, x, groups), self._target_hidden(x, groups)
+        td_loss, q_taken = self._action_td(b, h, h_tgt)
+        logged = {"td_loss": td_loss, "q_taken_mean": q_taken}
+        if not self.config.uses_roles:
+            return td_loss, logged
+        logged["role_td_loss"] = self._role_td(b, h, h_tgt)
+        return td_loss + logged["role_td_loss"], logged
+
     def update(self, b: Batch) -> dict[str, float]:
         """One learner step; returns the losses for logging."""
         b = b.to(self.device)
         metrics: dict[str, float] = {}
         if self.trains_action_encoder:
             metrics["encoder_loss"] = self._train_forward_model(b)
-        x = self.networks.inputs(b.obs, one_hot_last_actions(b.actions, self.spec.n_actions))
-        h, h_tgt = self._unroll_all(self.networks, x), self._target_hidden(x)
-        td_loss, q_taken = self._action_td(b, h, h_tgt)
-        loss = td_loss
-        metrics["td_loss"], metrics["q_taken_mean"] = td_loss.item(), q_taken.item()
-        if self.config.uses_roles:
-            role_td = self._role_td(b, h, h_tgt)
-            loss = loss + role_td
-            metrics["role_td_loss"] = role_td.item()
+        loss, logged = self.td_losses(b)
+        metrics |= {k: v.item() for k, v in logged.items()}
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(

@@ -1,9 +1,12 @@
 """``rode bench learner``: one full RODE learner update, fused versus a per-timestep loop.
 
 The loop variant is the same update written the way the authors' code runs it: both GRU
-encoders (and their targets) stepped one timestep at a time with GRUCell math, and every role
-head evaluated at every step before the stored role is picked. Both variants compute the same
-loss on the same batch (checked in the output), so the timing ratio is a like-for-like figure.
+encoders (and their targets) stepped one timestep at a time with GRUCell math over the whole
+batch-longest sequence, and every role head evaluated at every step before the stored role is
+picked. The padded variant is ours with one length group (``Learner.max_length_groups``), so
+``--lengths`` with a mix of short and long episodes shows what the grouping saves. All variants
+compute the same loss on the same batch (checked in the output), so the timing ratios are
+like-for-like figures.
 """
 
 from __future__ import annotations
@@ -19,8 +22,8 @@ from torch.utils.flop_counter import FlopCounterMode
 from rode.config import Config
 from rode.envs.base import EnvSpec
 from rode.episode_buffer import Batch
-from rode.learner import Learner
-from rode.networks import RodeNetworks, one_hot_last_actions
+from rode.learner import Group, Learner
+from rode.networks import RodeNetworks
 
 
 def _all_heads_then_pick(nets: RodeNetworks, h: torch.Tensor, roles: torch.Tensor) -> torch.Tensor:
@@ -44,7 +47,9 @@ class LoopLearner(Learner):
         for nets in (self.networks, self.target):
             nets.action_values = partial(_all_heads_then_pick, nets)
 
-    def _encode(self, encoder: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
+    def _encode(
+        self, encoder: torch.nn.Module, x: torch.Tensor, groups: list[Group]
+    ) -> torch.Tensor:
         b, t, n, _ = x.shape
         h = torch.zeros(b * n, encoder.hidden_dim)
         out = []
@@ -54,11 +59,17 @@ class LoopLearner(Learner):
         return torch.stack(out, dim=1)
 
 
-def synthetic_batch(spec: EnvSpec, config: Config, batch: int, t: int, seed: int) -> Batch:
-    """Full-length episodes with random contents; roles constant within blocks of c steps."""
+def synthetic_batch(
+    spec: EnvSpec, config: Config, batch: int, t: int, seed: int, lengths: list[int] | None = None
+) -> Batch:
+    """Episodes with random contents, ``lengths`` (cycled over the batch; default all ``t``)
+    steps long and padded to ``t``; roles constant within blocks of c steps."""
     g = torch.Generator().manual_seed(seed)
     n, a, k, c = spec.n_agents, spec.n_actions, config.max_roles, config.role_interval
     block_roles = torch.randint(0, k, (batch, -(-(t + 1) // c), n), generator=g)
+    cycle = lengths or [t]
+    ends = torch.tensor([cycle[i % len(cycle)] for i in range(batch)])
+    filled = (torch.arange(t)[None] < ends[:, None]).float()
     return Batch(
         obs=torch.rand(batch, t + 1, n, spec.obs_dim, generator=g),
         state=torch.rand(batch, t + 1, spec.state_dim, generator=g),
@@ -66,10 +77,10 @@ def synthetic_batch(spec: EnvSpec, config: Config, batch: int, t: int, seed: int
         alive=torch.ones(batch, t + 1, n, dtype=torch.bool),
         actions=torch.randint(0, a, (batch, t, n), generator=g),
         roles=block_roles.repeat_interleave(c, dim=1)[:, : t + 1],
-        reward=torch.rand(batch, t, generator=g),
+        reward=torch.rand(batch, t, generator=g) * filled,
         terminated=torch.zeros(batch, t),
-        filled=torch.ones(batch, t),
-        lengths=torch.full((batch,), t),
+        filled=filled,
+        lengths=ends,
     )
 
 
@@ -96,19 +107,29 @@ def peak_gflops(threads: int, size: int = 1024, repeats: int = 10) -> float:
     return 2 * size**3 / (ms / 1000) / 1e9
 
 
-def bench_learner(spec: EnvSpec, config: Config, batch: int, t: int, repeats: int) -> dict:
+def bench_learner(
+    spec: EnvSpec,
+    config: Config,
+    batch: int,
+    t: int,
+    repeats: int,
+    lengths: list[int] | None = None,
+) -> dict:
     torch.manual_seed(0)
-    fused, loop = Learner(spec, config), LoopLearner(spec, config)
-    loop.networks.load_state_dict(fused.networks.state_dict())
-    loop.target.load_state_dict(fused.target.state_dict())
-    for learner in (fused, loop):
+    fused, padded, loop = Learner(spec, config), Learner(spec, config), LoopLearner(spec, config)
+    padded.max_length_groups = 1
+    for learner in (padded, loop):
+        learner.networks.load_state_dict(fused.networks.state_dict())
+        learner.target.load_state_dict(fused.target.state_dict())
+    for learner in (fused, padded, loop):
         _phase_two(learner, spec, config)
-    b = synthetic_batch(spec, config, batch, t, seed=0)
-    x_loss = _loss_difference(fused, loop, b)
+    b = synthetic_batch(spec, config, batch, t, seed=0, lengths=lengths)
+    x_loss = _loss_difference([fused, padded, loop], b)
     with FlopCounterMode(display=False) as counter:
         fused.update(b)
     gflop = counter.get_total_flops() / 1e9
     fused_ms = _time(lambda: fused.update(b), repeats)
+    padded_ms = _time(lambda: padded.update(b), repeats)
     loop_ms = _time(lambda: loop.update(b), max(1, repeats // 2))
     peak = peak_gflops(torch.get_num_threads())
     achieved = gflop / (fused_ms / 1000)
@@ -119,11 +140,14 @@ def bench_learner(spec: EnvSpec, config: Config, batch: int, t: int, repeats: in
         "state": spec.state_dim,
         "T": t,
         "batch": batch,
+        "filled": round(float(b.filled.mean()), 4),
         "roles": config.max_roles,
         "threads": torch.get_num_threads(),
         "fused_ms": round(fused_ms, 2),
+        "padded_ms": round(padded_ms, 2),
         "loop_ms": round(loop_ms, 2),
         "speedup": round(loop_ms / fused_ms, 3),
+        "grouping_speedup": round(padded_ms / fused_ms, 3),
         "gflop_per_update": round(gflop, 3),
         "gflops_per_s": round(achieved, 2),
         "peak_gflops_per_s": round(peak, 2),
@@ -132,15 +156,8 @@ def bench_learner(spec: EnvSpec, config: Config, batch: int, t: int, repeats: in
     }
 
 
-def _loss_difference(fused: Learner, loop: Learner, b: Batch) -> float:
-    """|fused loss - loop loss| on the same weights: the two variants compute one update."""
-    losses = []
+def _loss_difference(learners: list[Learner], b: Batch) -> float:
+    """The largest |loss - first loss| on the same weights: the variants compute one update."""
     with torch.no_grad():
-        for learner in (fused, loop):
-            x = learner.networks.inputs(
-                b.obs, one_hot_last_actions(b.actions, fused.spec.n_actions)
-            )
-            h, h_tgt = learner._unroll_all(learner.networks, x), learner._target_hidden(x)
-            td, _ = learner._action_td(b, h, h_tgt)
-            losses.append(float(td + learner._role_td(b, h, h_tgt)))
-    return abs(losses[0] - losses[1])
+        losses = [float(learner.td_losses(b)[0]) for learner in learners]
+    return max(abs(x - losses[0]) for x in losses)

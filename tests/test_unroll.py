@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import itertools
+from itertools import pairwise
+
 import numpy as np
 import pytest
 import torch
@@ -10,7 +13,7 @@ from rode.actor import Actor
 from rode.config import Config
 from rode.envs.registry import make_env, map_preset
 from rode.episode_buffer import collate
-from rode.learner import Learner, unroll
+from rode.learner import Learner, length_groups, unroll
 from rode.networks import one_hot_last_actions
 from rode.trajectory_encoder import FeedForwardEncoder, TrajectoryEncoder
 
@@ -89,3 +92,68 @@ def test_actor_q_values_equal_learner_q_values(algo: str, monkeypatch: pytest.Mo
         assert len(role_q) == len(boundaries)
         for k, t in enumerate(boundaries):
             assert (rq[:, t] - role_q[k]).abs().max().item() < 1e-5
+
+
+def _padded_steps(groups: list[tuple[torch.Tensor, int]]) -> int:
+    return sum(len(idx) * steps for idx, steps in groups)
+
+
+@pytest.mark.parametrize("max_groups", [1, 2, 4])
+def test_length_groups_cover_the_batch_with_the_fewest_padded_steps(max_groups: int) -> None:
+    rng = np.random.default_rng(max_groups)
+    for _ in range(20):
+        steps = torch.as_tensor(rng.choice([5, 9, 30, 31, 401], size=12))
+        groups = length_groups(steps, max_groups)
+        members = torch.cat([idx for idx, _ in groups]).sort().values
+        assert members.tolist() == list(range(12))
+        assert len(groups) <= max_groups
+        for idx, longest in groups:
+            assert int(steps[idx].max()) == longest
+        # brute force: every way to cut the distinct sorted lengths into at most max_groups runs
+        u = sorted(set(steps.tolist()))
+        best = min(
+            sum(
+                int((steps <= hi).sum() - (steps <= lo).sum()) * hi
+                for lo, hi in pairwise((0, *cut))
+            )
+            for k in range(1, max_groups + 1)
+            for cut in ((*c, u[-1]) for c in itertools.combinations(u[:-1], k - 1))
+        )
+        assert _padded_steps(groups) == best
+
+
+def test_grouped_unroll_equals_one_unroll_where_episodes_have_steps() -> None:
+    torch.manual_seed(3)
+    enc = TrajectoryEncoder(6, 8)
+    steps = torch.tensor([3, 12, 4, 12, 5])
+    x = torch.randn(5, 12, 2, 6)
+    whole = unroll(enc, x)
+    groups = length_groups(steps, 2)
+    assert sorted(longest for _, longest in groups) == [5, 12]
+    grouped = unroll(enc, x, groups)
+    kept = (torch.arange(12)[None] < steps[:, None])[..., None, None].expand_as(whole)
+    assert (grouped - whole)[kept].abs().max().item() < 1e-6
+    assert grouped[[0, 2, 4], 5:].abs().max().item() == 0.0  # past the short group's longest
+
+
+def test_learner_update_is_the_same_with_and_without_length_groups() -> None:
+    """Grouping only skips padding: same losses, same weights after a step."""
+    from services.bench_learner import synthetic_batch
+
+    name = "toy/rendezvous"
+    config = Config(**map_preset(name), map=name).validate()
+    spec = make_env(name, 1, seed=0).spec
+    torch.manual_seed(4)
+    grouped, padded = Learner(spec, config), Learner(spec, config)
+    padded.max_length_groups = 1
+    padded.networks.load_state_dict(grouped.networks.state_dict())
+    padded.target.load_state_dict(grouped.target.state_dict())
+    for learner in (grouped, padded):
+        learner._set_role_masks([[0, 3, 6], [1, 4, 7], [2, 5, 8]])
+        learner.role_space_version = 1
+    b = synthetic_batch(spec, config, batch=6, t=20, seed=0, lengths=[3, 20, 8])
+    metrics = [learner.update(b) for learner in (grouped, padded)]
+    for key in ("td_loss", "role_td_loss", "grad_norm"):
+        assert metrics[0][key] == pytest.approx(metrics[1][key], rel=1e-5)
+    for p, q in zip(grouped.networks.parameters(), padded.networks.parameters(), strict=True):
+        assert torch.allclose(p, q, atol=1e-6)

@@ -15,6 +15,7 @@ from services.errors import UsageError
 # Batched envs per actor for the bench: the smallest B that clears 5,000 env steps/s on 3s5z
 # with one core (benchmarks/README.md has the sweep).
 DEFAULT_ACTOR_ENVS = 32
+SYNTHETIC_T = 150
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,11 +27,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     learner.add_argument("--actions", type=int, default=14)
     learner.add_argument("--obs", type=int, default=128)
     learner.add_argument("--state", type=int, default=216)
-    learner.add_argument("--T", type=int, default=150, dest="t")
+    learner.add_argument(
+        "--T",
+        type=int,
+        dest="t",
+        help=f"padded steps (default: the map's limit, else {SYNTHETIC_T})",
+    )
     learner.add_argument("--batch", type=int, default=32)
     learner.add_argument("--roles", type=int, default=5)
     learner.add_argument("--threads", type=int, default=0, help="torch threads (0: all cores)")
     learner.add_argument("--repeats", type=int, default=6)
+    learner.add_argument(
+        "--lengths",
+        help="episode lengths cycled over the batch, e.g. 35,35,35,35,400 (default: all T)",
+    )
     learner.add_argument("--set", action="append", default=[], dest="sets", metavar="KEY=VALUE")
     learner.add_argument("--json", action="store_true", help="(always JSON; accepted for symmetry)")
     learner.set_defaults(func=run_learner)
@@ -52,6 +62,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     actor.set_defaults(func=run_actor)
 
 
+def _lengths(text: str | None, t: int) -> list[int] | None:
+    if text is None:
+        return None
+    try:
+        lengths = [int(n) for n in text.split(",")]
+    except ValueError:
+        raise UsageError(f"--lengths must be comma-separated integers, got {text!r}") from None
+    if not all(0 < n <= t for n in lengths):
+        raise UsageError(f"--lengths must be between 1 and T={t}, got {text}")
+    return lengths
+
+
 def run_learner(args: argparse.Namespace) -> int:
     from services.bench_learner import bench_learner
 
@@ -65,15 +87,16 @@ def run_learner(args: argparse.Namespace) -> int:
             config = build_config(args.map, map_preset(args.map), sets=parse_sets(args.sets))
             t = spec.episode_limit if args.t is None else args.t
         else:
-            spec = EnvSpec("synthetic", args.agents, args.obs, args.state, args.actions, args.t)
+            t = SYNTHETIC_T if args.t is None else args.t
+            spec = EnvSpec("synthetic", args.agents, args.obs, args.state, args.actions, t)
             sets = {"n_roles": args.roles, **parse_sets(args.sets)}
             config = build_config("synthetic", {}, sets=sets)
-            t = args.t
     except (ConfigError, UnknownEnvError) as exc:
         raise UsageError(str(exc)) from None
     if min(args.batch, t, args.repeats) <= 0:
         raise UsageError("--batch, --T and --repeats must be positive")
-    print(json.dumps(bench_learner(spec, config, args.batch, t, args.repeats)))
+    lengths = _lengths(args.lengths, t)
+    print(json.dumps(bench_learner(spec, config, args.batch, t, args.repeats, lengths)))
     return 0
 
 

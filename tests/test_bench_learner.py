@@ -1,0 +1,29 @@
+"""``rode bench learner``: the fused, padded and loop updates agree; bad input is a usage error."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from services.cli import main
+
+SMALL = ["bench", "learner", "--agents", "3", "--actions", "7", "--obs", "10", "--state", "12"]
+SMALL += ["--roles", "2", "--batch", "4", "--threads", "1", "--repeats", "1"]
+
+
+def test_bench_learner_reports_the_three_variants_on_one_loss(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main([*SMALL, "--T", "20", "--lengths", "5,20"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["T"] == 20 and result["filled"] == pytest.approx(25 / 40)
+    assert result["loss_abs_diff"] < 1e-5
+    assert min(result["fused_ms"], result["padded_ms"], result["loop_ms"]) > 0
+
+
+@pytest.mark.parametrize("lengths", ["0,5", "21", "5,x"])
+def test_bench_learner_bad_lengths(lengths: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main([*SMALL, "--T", "20", "--lengths", lengths]) == 2
+    err = capsys.readouterr().err
+    assert "rode bench: error:" in err and "--lengths" in err
