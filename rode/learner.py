@@ -7,7 +7,8 @@ Read top to bottom, the update is the paper's section 2:
   4. one RMSprop step over everything but the forward model, which has its own.
 Roles are the ones stored in the batch; the learner never re-selects them. Both trajectory
 encoders are unrolled over whole sequences at once, in groups of episodes of similar length
-(``length_groups``), so a batch with one timed-out episode is not all padded to its length.
+(``length_groups``), and the TD targets are computed on the steps that exist only, so a batch
+with one timed-out episode is not all padded to its length.
 """
 
 from __future__ import annotations
@@ -48,6 +49,9 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 Group = tuple[torch.Tensor, int]  # episode indices into the batch, and the steps they need
+# More groups pad less but unroll in smaller pieces; 4 takes a corridor-like update 2.4x
+# faster than one group (benchmarks/README.md).
+LENGTH_GROUPS = 4
 
 
 def length_groups(steps: torch.Tensor, max_groups: int) -> list[Group]:
@@ -112,9 +116,9 @@ def block_sums(x: torch.Tensor, c: int, weights: torch.Tensor | None = None) -> 
 
 
 class Learner:
-    # More groups pad less but unroll in smaller pieces; 1 pads to the batch's longest, as the
-    # authors' code does. 4 takes a corridor-like update 2.4x faster than 1 (benchmarks/README).
-    max_length_groups = 4
+    # False runs the update the authors' way, over the whole batch padded to its longest episode
+    # (the benchmarks' baseline). The losses are the same either way.
+    skip_padding = True
 
     def __init__(
         self,
@@ -239,20 +243,33 @@ class Learner:
         return self._unroll_all(self.target, x, groups)
 
     def _action_td(self, b: Batch, h: Hidden, h_tgt: Hidden) -> tuple[torch.Tensor, torch.Tensor]:
-        """Eq. 6 with double Q; the target max is over A_{role at t+1} AND the env mask."""
+        """Eq. 6 with double Q; the target max is over A_{role at t+1} AND the env mask.
+
+        Evaluated on the steps that exist only (N rows, one per filled (episode, t)), so the
+        padding of a batch costs no Q-head or mixer work (unless ``skip_padding`` is off).
+        """
         net, tgt, t = self.networks, self.target, b.max_t
-        q = net.action_values(h.policy, b.roles)  # [B, T+1, n, A]
-        q_taken = q[:, :t].gather(-1, b.actions.unsqueeze(-1)).squeeze(-1)
+        rows = b.filled.bool() if self.skip_padding else torch.ones_like(b.filled, dtype=torch.bool)
+
+        def steps(x: torch.Tensor, shift: int = 0) -> torch.Tensor:
+            """x [B, T(+1), ...] at steps t + shift of the rows evaluated, as [N, ...]."""
+            return x[:, shift : shift + t][rows]
+
+        q = net.action_values(steps(h.policy), steps(b.roles))  # [N, n, A]
+        q_taken = q.gather(-1, steps(b.actions).unsqueeze(-1)).squeeze(-1)
         with torch.no_grad():
-            allowed = net.allowed_actions(b.avail[:, 1:], b.roles[:, 1:])
-            best = q[:, 1:].masked_fill(~allowed, float("-inf")).argmax(-1, keepdim=True)
-            q_next = tgt.action_values(h_tgt.policy[:, 1:], b.roles[:, 1:])
+            roles_next = steps(b.roles, 1)
+            allowed = net.allowed_actions(steps(b.avail, 1), roles_next)
+            q_online = net.action_values(steps(h.policy, 1), roles_next)
+            best = q_online.masked_fill(~allowed, float("-inf")).argmax(-1, keepdim=True)
+            q_next = tgt.action_values(steps(h_tgt.policy, 1), roles_next)
             q_next = q_next.gather(-1, best).squeeze(-1)
-            y = b.reward + self.config.gamma * (1 - b.terminated) * tgt.mixer(
-                q_next, b.state[:, 1:]
+            y = steps(b.reward) + self.config.gamma * (1 - steps(b.terminated)) * tgt.mixer(
+                q_next, steps(b.state, 1)
             )
-        q_tot = net.mixer(q_taken, b.state[:, :t])
-        return masked_mean((q_tot - y).pow(2), b.filled), masked_mean(q_taken.mean(-1), b.filled)
+        q_tot = net.mixer(q_taken, steps(b.state))
+        filled = steps(b.filled)
+        return masked_mean((q_tot - y).pow(2), filled), masked_mean(q_taken.mean(-1), filled)
 
     def _role_td(self, b: Batch, h: Hidden, h_tgt: Hidden) -> torch.Tensor:
         """Eq. 4 on blocks of c steps, starting at t = 0, c, 2c, ...; double Q over roles."""
@@ -290,7 +307,8 @@ class Learner:
     def td_losses(self, b: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The loss of steps 2-3 (action TD, plus role TD with roles) and the figures to log."""
         x = self.networks.inputs(b.obs, one_hot_last_actions(b.actions, self.spec.n_actions))
-        groups = length_groups(b.lengths + 1, self.max_length_groups)  # obs steps: length + 1
+        n_groups = LENGTH_GROUPS if self.skip_padding else 1
+        groups = length_groups(b.lengths + 1, n_groups)  # obs steps: length + 1
         h, h_tgt = self._unroll_all(self.networks, x, groups), self._target_hidden(x, groups)
         td_loss, q_taken = self._action_td(b, h, h_tgt)
         logged = {"td_loss": td_loss, "q_taken_mean": q_taken}

@@ -3,8 +3,9 @@
 The loop variant is the same update written the way the authors' code runs it: both GRU
 encoders (and their targets) stepped one timestep at a time with GRUCell math over the whole
 batch-longest sequence, and every role head evaluated at every step before the stored role is
-picked. The padded variant is ours with one length group (``Learner.max_length_groups``), so
-``--lengths`` with a mix of short and long episodes shows what the grouping saves. All variants
+picked. The padded variant is ours over the batch padded to its longest episode
+(``Learner.skip_padding`` off), so ``--lengths`` with a mix of short and long episodes shows
+what skipping the padding saves; the loop variant pads the same way. All variants
 compute the same loss on the same batch (checked in the output), so the timing ratios are
 like-for-like figures.
 """
@@ -41,6 +42,8 @@ def _all_heads_then_pick(nets: RodeNetworks, h: torch.Tensor, roles: torch.Tenso
 
 class LoopLearner(Learner):
     """The authors' style: a Python loop over timesteps, all role heads computed."""
+
+    skip_padding = False
 
     def __init__(self, spec: EnvSpec, config: Config) -> None:
         super().__init__(spec, config)
@@ -117,7 +120,7 @@ def bench_learner(
 ) -> dict:
     torch.manual_seed(0)
     fused, padded, loop = Learner(spec, config), Learner(spec, config), LoopLearner(spec, config)
-    padded.max_length_groups = 1
+    padded.skip_padding = False
     for learner in (padded, loop):
         learner.networks.load_state_dict(fused.networks.state_dict())
         learner.target.load_state_dict(fused.target.state_dict())
@@ -147,7 +150,7 @@ def bench_learner(
         "padded_ms": round(padded_ms, 2),
         "loop_ms": round(loop_ms, 2),
         "speedup": round(loop_ms / fused_ms, 3),
-        "grouping_speedup": round(padded_ms / fused_ms, 3),
+        "skip_padding_speedup": round(padded_ms / fused_ms, 3),
         "gflop_per_update": round(gflop, 3),
         "gflops_per_s": round(achieved, 2),
         "peak_gflops_per_s": round(peak, 2),

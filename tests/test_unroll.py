@@ -136,8 +136,8 @@ def test_grouped_unroll_equals_one_unroll_where_episodes_have_steps() -> None:
     assert grouped[[0, 2, 4], 5:].abs().max().item() == 0.0  # past the short group's longest
 
 
-def test_learner_update_is_the_same_with_and_without_length_groups() -> None:
-    """Grouping only skips padding: same losses, same weights after a step."""
+def test_learner_update_is_the_same_with_and_without_padding() -> None:
+    """Skipping the padding leaves the losses and the weights after a step as they were."""
     from services.bench_learner import synthetic_batch
 
     name = "toy/rendezvous"
@@ -145,7 +145,7 @@ def test_learner_update_is_the_same_with_and_without_length_groups() -> None:
     spec = make_env(name, 1, seed=0).spec
     torch.manual_seed(4)
     grouped, padded = Learner(spec, config), Learner(spec, config)
-    padded.max_length_groups = 1
+    padded.skip_padding = False
     padded.networks.load_state_dict(grouped.networks.state_dict())
     padded.target.load_state_dict(grouped.target.state_dict())
     for learner in (grouped, padded):

@@ -1,0 +1,50 @@
+"""The action TD (paper Eq. 6) on the filled steps only equals it step by step over episodes."""
+
+from __future__ import annotations
+
+import torch
+
+from rode.config import Config
+from rode.envs.registry import make_env, map_preset
+from rode.episode_buffer import Batch
+from rode.learner import Hidden, Learner
+from services.bench_learner import synthetic_batch
+
+
+def _step_by_step(learner: Learner, b: Batch, h: Hidden, h_tgt: Hidden) -> torch.Tensor:
+    """Eq. 6 one (episode, t) at a time, looping over each episode's own length."""
+    net, tgt, gamma = learner.networks, learner.target, learner.config.gamma
+    errors = []
+    for i, length in enumerate(b.lengths.tolist()):
+        for s in range(length):
+            q = net.action_values(h.policy[i, s], b.roles[i, s])
+            q_a = q.gather(-1, b.actions[i, s, :, None]).squeeze(-1)
+            allowed = net.allowed_actions(b.avail[i, s + 1], b.roles[i, s + 1])
+            online = net.action_values(h.policy[i, s + 1], b.roles[i, s + 1])
+            a_next = online.masked_fill(~allowed, float("-inf")).argmax(-1, keepdim=True)
+            q_next = tgt.action_values(h_tgt.policy[i, s + 1], b.roles[i, s + 1])
+            v_next = tgt.mixer(q_next.gather(-1, a_next).squeeze(-1), b.state[i, s + 1])
+            y = b.reward[i, s] + gamma * (1 - b.terminated[i, s]) * v_next
+            errors.append((net.mixer(q_a, b.state[i, s]) - y) ** 2)
+    return torch.stack(errors).mean()
+
+
+def test_action_td_on_filled_steps_equals_the_per_step_loop() -> None:
+    name = "toy/rendezvous"
+    config = Config(**map_preset(name), map=name).validate()
+    spec = make_env(name, 1, seed=0).spec
+    torch.manual_seed(5)
+    learner = Learner(spec, config)
+    learner._set_role_masks([[0, 3, 6], [1, 4, 7], [2, 5, 8]])
+    learner.target.load_state_dict(learner.networks.state_dict())
+    for p in learner.target.parameters():
+        p.data.add_(0.1 * torch.randn_like(p))  # a target that differs from the online nets
+    b = synthetic_batch(spec, config, batch=4, t=9, seed=1, lengths=[2, 9, 5])
+    b.terminated[0, 1] = b.terminated[2, 4] = 1.0  # two episodes end in a terminal state
+    b.avail[1, 3, :, [0, 3, 6]] = False  # role 0's actions unavailable at one step
+    h = Hidden(torch.randn(4, 10, spec.n_agents, config.hidden_dim), None)
+    h_tgt = Hidden(torch.randn(4, 10, spec.n_agents, config.hidden_dim), None)
+    with torch.no_grad():
+        td, _ = learner._action_td(b, h, h_tgt)
+        expected = _step_by_step(learner, b, h, h_tgt)
+    assert abs(td.item() - expected.item()) < 1e-5 * max(1.0, expected.item())
