@@ -1,7 +1,8 @@
 """Whole episodes in a ring buffer, sampled as batches padded to the longest episode drawn.
 
 Each episode keeps its own length (no padding to the episode limit in memory); a sampled
-batch is padded only to its own longest episode, so the learner never unrolls empty steps.
+batch is padded only to its own longest episode (and the learner skips even that padding:
+``rode.learner.length_groups``).
 Stored episodes are packed (``PackedEpisode``): float16 features, bit-packed masks, and no
 bytes for all-zero observation rows (dead agents), so 5,000 long 27-agent episodes fit in RAM.
 """
