@@ -49,8 +49,9 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 Group = tuple[torch.Tensor, int]  # episode indices into the batch, and the steps they need
-# More groups pad less but unroll in smaller pieces; 4 takes a corridor-like update 2.4x
-# faster than one group (benchmarks/README.md).
+# More groups pad less but unroll in smaller pieces. In a GRU-only test on corridor-like
+# lengths, 2, 3 and 4 groups took 0.47, 0.45 and 0.43 of one group's time; with 4 a whole
+# update is 2.4x faster than with one (benchmarks/README.md).
 LENGTH_GROUPS = 4
 
 
