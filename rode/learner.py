@@ -7,8 +7,8 @@ Read top to bottom, the update is the paper's section 2:
   4. one RMSprop step over everything but the forward model, which has its own.
 Roles are the ones stored in the batch; the learner never re-selects them. Both trajectory
 encoders are unrolled over whole sequences at once, in groups of episodes of similar length
-(``length_groups``), and the TD targets are computed on the steps that exist only, so a batch
-with one timed-out episode is not all padded to its length.
+(``length_groups``), and every hidden state is kept as one row per step that exists
+(``Packing``), so a batch with one timed-out episode is not all padded to its length.
 """
 
 from __future__ import annotations
@@ -38,7 +38,8 @@ FULL_SPACE_ABLATIONS = ("full_spaces", "full_no_repr")
 
 
 class Hidden(NamedTuple):
-    """Trajectory-encoder outputs for a batch, [B, T+1, n, H]; ``role`` is None without roles."""
+    """Trajectory-encoder outputs as packed rows [R, n, H] (``Packing``); ``role`` is None
+    without roles."""
 
     policy: torch.Tensor
     role: torch.Tensor | None
@@ -84,23 +85,56 @@ def length_groups(steps: torch.Tensor, max_groups: int) -> list[Group]:
     return groups
 
 
-def unroll(
-    encoder: torch.nn.Module, x: torch.Tensor, groups: list[Group] | None = None
-) -> torch.Tensor:
-    """Encoder outputs for inputs [B, T, n, in] as [B, T, n, H], agents folded into the batch.
-
-    Each of ``groups`` is unrolled only as far as it needs; its later steps come out as zeros,
-    which every loss masks. The encoders are causal, so the steps kept are exactly what one
-    unroll of the whole batch gives.
-    """
+def unroll(encoder: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """Encoder outputs for inputs [B, T, n, in] as [B, T, n, H], agents folded into the batch."""
     b, t, n, _ = x.shape
-    parts, order = [], []
-    for idx, steps in groups or [(torch.arange(b, device=x.device), t)]:
-        xg = x[idx, :steps].transpose(1, 2).reshape(len(idx) * n, steps, -1)
-        out = encoder.unroll(xg).view(len(idx), n, steps, -1).transpose(1, 2)
-        parts.append(F.pad(out, (0, 0, 0, 0, 0, t - steps)))
-        order.append(idx)
-    return torch.cat(parts)[torch.cat(order).argsort()]
+    out = encoder.unroll(x.transpose(1, 2).reshape(b * n, t, -1))
+    return out.view(b, n, t, -1).transpose(1, 2)
+
+
+class Packing(NamedTuple):
+    """Where a batch's steps sit as rows: every hidden state the learner keeps is [R, n, H].
+
+    Episode e's obs steps s = 0 .. steps[e] - 1 are rows offsets[e] + s, in episode order
+    (steps = length + 1, or the batch's T + 1 with ``skip_padding`` off), so no tensor is padded
+    to the longest episode. ``rows`` [B, T] marks the transitions (t, t + 1) that exist, in the
+    order that ``x[:, :T][rows]`` takes them from a batch tensor; ``now`` holds their rows at t,
+    and the rows at t + 1 are ``now + 1``.
+    """
+
+    groups: list[Group]  # the unroll's length groups
+    keep: torch.Tensor  # [B, T+1] the (episode, s) that have a row
+    order: torch.Tensor  # [R] puts the groups' rows in episode order
+    offsets: torch.Tensor  # [B] each episode's first row
+    last: torch.Tensor  # [B] each episode's last step
+    rows: torch.Tensor  # [B, T] the transitions that exist
+    now: torch.Tensor  # [N] their rows at t
+
+    def at(self, h: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        """Rows [R, ...] at per-episode steps s [B, K] (at most each one's last) -> [B, K, ...]."""
+        index = self.offsets[:, None] + torch.minimum(s, self.last[:, None])
+        return h.index_select(0, index.flatten()).unflatten(0, index.shape)
+
+
+def pack(steps: torch.Tensor, t: int, max_groups: int) -> Packing:
+    """The packing of episodes with ``steps`` obs steps each, padded to ``t`` in the batch."""
+    groups = length_groups(steps, max_groups)
+    keep = torch.arange(t, device=steps.device) < steps[:, None]
+    offsets = steps.cumsum(0) - steps
+    row = offsets[:, None] + torch.arange(t, device=steps.device)  # the row each step would get
+    order = torch.cat([row[idx, :s][keep[idx, :s]] for idx, s in groups]).argsort()
+    rows = keep[:, 1:]
+    return Packing(groups, keep, order, offsets, steps - 1, rows, row[:, :-1][rows])
+
+
+def unroll_packed(encoder: torch.nn.Module, x: torch.Tensor, p: Packing) -> torch.Tensor:
+    """Encoder outputs for inputs [B, T, n, in] as rows [R, n, H].
+
+    Each length group is unrolled only as far as its longest episode. The encoders are causal,
+    so the rows kept are exactly what one unroll of the whole batch gives.
+    """
+    parts = [unroll(encoder, x[idx, :s])[p.keep[idx, :s]] for idx, s in p.groups]
+    return torch.cat(parts).index_select(0, p.order)
 
 
 def gather_time(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -228,42 +262,48 @@ class Learner:
 
     # -- TD losses -----------------------------------------------------------------------------
 
-    def _encode(
-        self, encoder: torch.nn.Module, x: torch.Tensor, groups: list[Group]
-    ) -> torch.Tensor:
-        """Hidden states for the whole sequence; a hook so benchmarks can swap in a loop."""
-        return unroll(encoder, x, groups)
+    def packing(self, b: Batch) -> Packing:
+        """Rows for the steps that exist, or for every step of the padded batch (the authors')."""
+        t = b.obs.shape[1]
+        if self.skip_padding:
+            return pack(b.lengths + 1, t, LENGTH_GROUPS)  # obs steps: length + 1
+        return pack(torch.full_like(b.lengths, t), t, 1)
 
-    def _unroll_all(self, nets: RodeNetworks, x: torch.Tensor, groups: list[Group]) -> Hidden:
-        """Both trajectory encoders of ``nets`` over the whole sequence [B, T+1, n, H]."""
-        role = self._encode(nets.role_encoder, x, groups) if self.config.uses_roles else None
-        return Hidden(self._encode(nets.policy_encoder, x, groups), role)
+    def _encode(self, encoder: torch.nn.Module, x: torch.Tensor, p: Packing) -> torch.Tensor:
+        """Hidden states for the whole sequence; a hook so benchmarks can swap in a loop."""
+        return unroll_packed(encoder, x, p)
+
+    def _unroll_all(self, nets: RodeNetworks, x: torch.Tensor, p: Packing) -> Hidden:
+        """Both trajectory encoders of ``nets`` over the whole sequence."""
+        role = self._encode(nets.role_encoder, x, p) if self.config.uses_roles else None
+        return Hidden(self._encode(nets.policy_encoder, x, p), role)
 
     @torch.no_grad()
-    def _target_hidden(self, x: torch.Tensor, groups: list[Group]) -> Hidden:
-        return self._unroll_all(self.target, x, groups)
+    def _target_hidden(self, x: torch.Tensor, p: Packing) -> Hidden:
+        return self._unroll_all(self.target, x, p)
 
-    def _action_td(self, b: Batch, h: Hidden, h_tgt: Hidden) -> tuple[torch.Tensor, torch.Tensor]:
+    def _action_td(
+        self, b: Batch, p: Packing, h: Hidden, h_tgt: Hidden
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Eq. 6 with double Q; the target max is over A_{role at t+1} AND the env mask.
 
-        Evaluated on the steps that exist only (N rows, one per filled (episode, t)), so the
-        padding of a batch costs no Q-head or mixer work (unless ``skip_padding`` is off).
+        Evaluated on the transitions that exist only (N rows, one per filled (episode, t)), so
+        the padding of a batch costs no Q-head or mixer work (unless ``skip_padding`` is off).
         """
         net, tgt, t = self.networks, self.target, b.max_t
-        rows = b.filled.bool() if self.skip_padding else torch.ones_like(b.filled, dtype=torch.bool)
 
         def steps(x: torch.Tensor, shift: int = 0) -> torch.Tensor:
-            """x [B, T(+1), ...] at steps t + shift of the rows evaluated, as [N, ...]."""
-            return x[:, shift : shift + t][rows]
+            """Batch tensor x [B, T(+1), ...] at steps t + shift of the transitions, [N, ...]."""
+            return x[:, shift : shift + t][p.rows]
 
-        q = net.action_values(steps(h.policy), steps(b.roles))  # [N, n, A]
+        q = net.action_values(h.policy.index_select(0, p.now), steps(b.roles))  # [N, n, A]
         q_taken = q.gather(-1, steps(b.actions).unsqueeze(-1)).squeeze(-1)
         with torch.no_grad():
             roles_next = steps(b.roles, 1)
             allowed = net.allowed_actions(steps(b.avail, 1), roles_next)
-            q_online = net.action_values(steps(h.policy, 1), roles_next)
+            q_online = net.action_values(h.policy.index_select(0, p.now + 1), roles_next)
             best = q_online.masked_fill(~allowed, float("-inf")).argmax(-1, keepdim=True)
-            q_next = tgt.action_values(steps(h_tgt.policy, 1), roles_next)
+            q_next = tgt.action_values(h_tgt.policy.index_select(0, p.now + 1), roles_next)
             q_next = q_next.gather(-1, best).squeeze(-1)
             y = steps(b.reward) + self.config.gamma * (1 - steps(b.terminated)) * tgt.mixer(
                 q_next, steps(b.state, 1)
@@ -272,7 +312,7 @@ class Learner:
         filled = steps(b.filled)
         return masked_mean((q_tot - y).pow(2), filled), masked_mean(q_taken.mean(-1), filled)
 
-    def _role_td(self, b: Batch, h: Hidden, h_tgt: Hidden) -> torch.Tensor:
+    def _role_td(self, b: Batch, p: Packing, h: Hidden, h_tgt: Hidden) -> torch.Tensor:
         """Eq. 4 on blocks of c steps, starting at t = 0, c, 2c, ...; double Q over roles."""
         net, tgt, cfg = self.networks, self.target, self.config
         c, t = cfg.role_interval, b.max_t
@@ -281,7 +321,7 @@ class Learner:
         next_idx = torch.minimum(start_idx + c, b.lengths[:, None])  # [B, blocks]
         valid = (start_idx < b.lengths[:, None]).float()
 
-        q_start = net.role_values(h.role[:, starts])  # [B, blocks, n, K]
+        q_start = net.role_values(p.at(h.role, start_idx))  # [B, blocks, n, K]
         roles = b.roles[:, starts]
         # Episodes from before a (re)fit may hold roles that no longer exist: leave them out.
         stale = ~net.role_valid[roles]
@@ -289,9 +329,9 @@ class Learner:
         q_taken = q_start.gather(-1, roles.unsqueeze(-1)).squeeze(-1).masked_fill(stale, 0.0)
         with torch.no_grad():
             allowed = net.allowed_roles(gather_time(b.avail, next_idx))
-            q_online = net.role_values(gather_time(h.role, next_idx))
+            q_online = net.role_values(p.at(h.role, next_idx))
             best = q_online.masked_fill(~allowed, float("-inf")).argmax(-1, keepdim=True)
-            q_next = tgt.role_values(gather_time(h_tgt.role, next_idx)).gather(-1, best).squeeze(-1)
+            q_next = tgt.role_values(p.at(h_tgt.role, next_idx)).gather(-1, best).squeeze(-1)
             v_next = tgt.role_mixer(q_next, gather_time(b.state, next_idx))
             reward = b.reward * b.filled
             if cfg.role_return == "smdp":
@@ -308,14 +348,13 @@ class Learner:
     def td_losses(self, b: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The loss of steps 2-3 (action TD, plus role TD with roles) and the figures to log."""
         x = self.networks.inputs(b.obs, one_hot_last_actions(b.actions, self.spec.n_actions))
-        n_groups = LENGTH_GROUPS if self.skip_padding else 1
-        groups = length_groups(b.lengths + 1, n_groups)  # obs steps: length + 1
-        h, h_tgt = self._unroll_all(self.networks, x, groups), self._target_hidden(x, groups)
-        td_loss, q_taken = self._action_td(b, h, h_tgt)
+        p = self.packing(b)
+        h, h_tgt = self._unroll_all(self.networks, x, p), self._target_hidden(x, p)
+        td_loss, q_taken = self._action_td(b, p, h, h_tgt)
         logged = {"td_loss": td_loss, "q_taken_mean": q_taken}
         if not self.config.uses_roles:
             return td_loss, logged
-        logged["role_td_loss"] = self._role_td(b, h, h_tgt)
+        logged["role_td_loss"] = self._role_td(b, p, h, h_tgt)
         return td_loss + logged["role_td_loss"], logged
 
     def update(self, b: Batch) -> dict[str, float]:

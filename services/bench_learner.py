@@ -23,7 +23,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from rode.config import Config
 from rode.envs.base import EnvSpec
 from rode.episode_buffer import Batch
-from rode.learner import Group, Learner
+from rode.learner import Learner, Packing
 from rode.networks import RodeNetworks
 
 
@@ -50,16 +50,14 @@ class LoopLearner(Learner):
         for nets in (self.networks, self.target):
             nets.action_values = partial(_all_heads_then_pick, nets)
 
-    def _encode(
-        self, encoder: torch.nn.Module, x: torch.Tensor, groups: list[Group]
-    ) -> torch.Tensor:
+    def _encode(self, encoder: torch.nn.Module, x: torch.Tensor, p: Packing) -> torch.Tensor:
         b, t, n, _ = x.shape
         h = torch.zeros(b * n, encoder.hidden_dim)
         out = []
         for step in range(t):
             h = encoder.step(x[:, step].reshape(b * n, -1), h)
             out.append(h.view(b, n, -1))
-        return torch.stack(out, dim=1)
+        return torch.stack(out, dim=1)[p.keep]
 
 
 def synthetic_batch(

@@ -1,4 +1,4 @@
-"""The action TD (paper Eq. 6) on the filled steps only equals it step by step over episodes."""
+"""The action TD (paper Eq. 6) on the packed rows equals it step by step over episodes."""
 
 from __future__ import annotations
 
@@ -44,7 +44,10 @@ def test_action_td_on_filled_steps_equals_the_per_step_loop() -> None:
     b.avail[1, 3, :, [0, 3, 6]] = False  # role 0's actions unavailable at one step
     h = Hidden(torch.randn(4, 10, spec.n_agents, config.hidden_dim), None)
     h_tgt = Hidden(torch.randn(4, 10, spec.n_agents, config.hidden_dim), None)
+    p = learner.packing(b)
     with torch.no_grad():
-        td, _ = learner._action_td(b, h, h_tgt)
+        td, _ = learner._action_td(
+            b, p, Hidden(h.policy[p.keep], None), Hidden(h_tgt.policy[p.keep], None)
+        )
         expected = _step_by_step(learner, b, h, h_tgt)
     assert abs(td.item() - expected.item()) < 1e-5 * max(1.0, expected.item())

@@ -104,8 +104,9 @@ def _role_td_targets(
         return real(x, mask)
 
     monkeypatch.setattr(learner_mod, "masked_mean", capture)
-    hidden = Hidden(policy=h, role=h)
-    learner._role_td(batch, hidden, hidden)
+    p = learner.packing(batch)
+    hidden = Hidden(policy=h[p.keep], role=h[p.keep])
+    learner._role_td(batch, p, hidden, hidden)
     ((squared, valid),) = seen
     return squared.sqrt(), valid
 

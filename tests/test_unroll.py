@@ -13,7 +13,7 @@ from rode.actor import Actor
 from rode.config import Config
 from rode.envs.registry import make_env, map_preset
 from rode.episode_buffer import collate
-from rode.learner import Learner, length_groups, unroll
+from rode.learner import Learner, length_groups, pack, unroll, unroll_packed
 from rode.networks import one_hot_last_actions
 from rode.trajectory_encoder import FeedForwardEncoder, TrajectoryEncoder
 
@@ -122,18 +122,26 @@ def test_length_groups_cover_the_batch_with_the_fewest_padded_steps(max_groups: 
         assert _padded_steps(groups) == best
 
 
-def test_grouped_unroll_equals_one_unroll_where_episodes_have_steps() -> None:
+def test_packed_unroll_equals_one_unroll_where_episodes_have_steps() -> None:
     torch.manual_seed(3)
     enc = TrajectoryEncoder(6, 8)
     steps = torch.tensor([3, 12, 4, 12, 5])
     x = torch.randn(5, 12, 2, 6)
     whole = unroll(enc, x)
-    groups = length_groups(steps, 2)
-    assert sorted(longest for _, longest in groups) == [5, 12]
-    grouped = unroll(enc, x, groups)
-    kept = (torch.arange(12)[None] < steps[:, None])[..., None, None].expand_as(whole)
-    assert (grouped - whole)[kept].abs().max().item() < 1e-6
-    assert grouped[[0, 2, 4], 5:].abs().max().item() == 0.0  # past the short group's longest
+    p = pack(steps, 12, 2)
+    assert sorted(longest for _, longest in p.groups) == [5, 12]
+    packed = unroll_packed(enc, x, p)
+    assert packed.shape == (int(steps.sum()), 2, 8)
+    for e, n in enumerate(steps.tolist()):  # episode e's steps are rows offsets[e] + s
+        rows = packed[p.offsets[e] : p.offsets[e] + n]
+        assert (rows - whole[e, :n]).abs().max().item() < 1e-6
+    # the transitions (t, t + 1) of every episode, in batch order
+    assert p.rows.sum().item() == int((steps - 1).sum())
+    assert torch.equal(packed[p.now], whole[:, :11][p.rows])
+    assert torch.equal(packed[p.now + 1], whole[:, 1:][p.rows])
+    # steps past an episode's last read its last step
+    at = p.at(packed, torch.tensor([[0, 2, 11]] * 5))
+    assert torch.equal(at[0, 2], whole[0, 2]) and torch.equal(at[4, 2], whole[4, 4])
 
 
 def test_learner_update_is_the_same_with_and_without_padding() -> None:
