@@ -107,8 +107,12 @@ class Packing(NamedTuple):
     order: torch.Tensor  # [R] puts the groups' rows in episode order
     offsets: torch.Tensor  # [B] each episode's first row
     last: torch.Tensor  # [B] each episode's last step
-    rows: torch.Tensor  # [B, T] the transitions that exist
-    now: torch.Tensor  # [N] their rows at t
+    now: torch.Tensor  # [N] the rows at t of the transitions that exist
+
+    @property
+    def rows(self) -> torch.Tensor:
+        """[B, T] the transitions (t, t + 1) that exist: those whose t + 1 has a row."""
+        return self.keep[:, 1:]
 
     def at(self, h: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         """Rows [R, ...] at per-episode steps s [B, K] (at most each one's last) -> [B, K, ...]."""
@@ -123,8 +127,7 @@ def pack(steps: torch.Tensor, t: int, max_groups: int) -> Packing:
     offsets = steps.cumsum(0) - steps
     row = offsets[:, None] + torch.arange(t, device=steps.device)  # the row each step would get
     order = torch.cat([row[idx, :s][keep[idx, :s]] for idx, s in groups]).argsort()
-    rows = keep[:, 1:]
-    return Packing(groups, keep, order, offsets, steps - 1, rows, row[:, :-1][rows])
+    return Packing(groups, keep, order, offsets, steps - 1, row[:, :-1][keep[:, 1:]])
 
 
 def unroll_packed(encoder: torch.nn.Module, x: torch.Tensor, p: Packing) -> torch.Tensor:
