@@ -4,6 +4,7 @@
     python benchmarks/reproduce.py run EXP ... [--parallel 2] [--hours H] [--steps N] [--maps M]
                                                [--seeds S]
     python benchmarks/reproduce.py report EXP ...        # JSON + PNG into benchmarks/results/
+    python benchmarks/reproduce.py values EXP ...        # Q_tot against the return that followed
 
 ``--root DIR`` and ``--registry URL`` (before the verb) put run dirs and checkpoints elsewhere.
 
@@ -91,7 +92,7 @@ TRANSFER_SETS = (
     "last_action_input=false",
 )
 TRANSFER_TARGETS = ("corridor_2x", "corridor_3x")
-TRANSFER_EPISODES = 32
+EVAL_EPISODES = 32  # greedy episodes of a transfer or values evaluation
 # Every queued run checkpoints often enough that a killed process loses little.
 COMMON_SETS = ("checkpoint_interval=50000",)
 
@@ -423,15 +424,43 @@ def _variant(run_name: str) -> str:
     return run_name.rsplit("-s", 1)[0]
 
 
+def _eval(queue: Queue, ref: str, *options: str) -> dict:
+    """``rode eval REF --json`` on 32 greedy episodes, with ``options``."""
+    cmd = [RODE, "eval", ref, "--json", "--episodes", str(EVAL_EPISODES), *options]
+    out = subprocess.run(
+        [*cmd, "--registry", queue.registry], check=True, capture_output=True, text=True, cwd=ROOT
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def _transfer(queue: Queue, run: Run) -> dict[str, dict]:
     """Greedy win rates of the run's latest policy on its map and the larger corridors."""
-    results = {}
-    for target in (run.map, *TRANSFER_TARGETS):
-        cmd = [RODE, "eval", str(queue.resume_ref(run)), "--map", target, "--json"]
-        cmd += ["--episodes", str(TRANSFER_EPISODES), "--registry", queue.registry]
-        out = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=ROOT)
-        results[target] = json.loads(out.stdout.strip().splitlines()[-1])
-    return results
+    ref = str(queue.resume_ref(run))
+    return {target: _eval(queue, ref, "--map", target) for target in (run.map, *TRANSFER_TARGETS)}
+
+
+def cmd_values(args: argparse.Namespace) -> None:
+    """Greedy Q_tot against the return that followed (``rode eval --values``), for every run
+    whose checkpoint is on this machine. Checkpoints do not outlive the machine that trained
+    them (only unfinished runs keep one, in resume/), so values.json keeps each row by (run,
+    env steps) and every call adds to it."""
+    path: Path = args.out / "values.json"
+    rows = (
+        {(r["run"], r["env_steps"]): r for r in json.loads(path.read_text())}
+        if path.exists()
+        else {}
+    )
+    for run in _runs(args.experiments):
+        if (ref := args.queue.resume_ref(run)) is None:
+            continue
+        row = {"run": run.name} | _eval(args.queue, ref, "--values")
+        rows[run.name, row["env_steps"]] = row
+        print(f"{run.name} at {row['env_steps']:,}: overestimate {row['overestimate']}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(
+        json.dumps(sorted(rows.values(), key=lambda r: (r["run"], r["env_steps"])), indent=1) + "\n"
+    )
+    print(f"wrote {path} ({len(rows)} rows)")
 
 
 def _markdown(table: list[dict]) -> str:
@@ -631,6 +660,10 @@ def main() -> None:
     p.add_argument("experiments", nargs="*", metavar="EXP", help=ALL_EXPERIMENTS)
     p.add_argument("--out", type=Path, default=RESULTS)
     p.set_defaults(func=cmd_report)
+    p = sub.add_parser("values", help="greedy Q_tot against the return, into values.json")
+    p.add_argument("experiments", nargs="*", metavar="EXP", help=ALL_EXPERIMENTS)
+    p.add_argument("--out", type=Path, default=RESULTS)
+    p.set_defaults(func=cmd_values)
     args = ap.parse_args()
     # (argparse rejects an empty nargs="*" list against choices, so these are checked here)
     if unknown := [e for e in args.experiments if e not in EXPERIMENTS]:

@@ -35,22 +35,33 @@ from rode.reporting import (
     write_run_plots,
 )
 from rode.role_action_spaces import Clusterer
+from rode.value_estimates import value_estimates
 
 CheckpointSink = Callable[[Checkpoint], str]
 EVAL_SEED_OFFSET = 100_003
 PROGRESS_SECONDS = 10.0  # a progress line at least this often, between metrics rows
 
 
-def evaluate(
+def play(
     map_name: str, networks: RodeNetworks, config: Config, episodes: int, seed: int
-) -> dict[str, float]:
+) -> list[Episode]:
     """Greedy play (epsilon 0 for roles and actions) on env instances of its own."""
     env = make_env(map_name, min(config.num_envs, episodes), seed, **config.env_options())
     try:
         actor = Actor(env, networks, config.role_interval, seed)
-        return summarize(run_episodes(actor, episodes, epsilon=0.0), prefix="test_")
+        return run_episodes(actor, episodes, epsilon=0.0)
     finally:
         env.close()
+
+
+def evaluate(
+    map_name: str, networks: RodeNetworks, config: Config, episodes: int, seed: int
+) -> dict[str, float | None]:
+    """Greedy results, and how far Q_tot was off the return that followed (a rising gap is
+    the value divergence that precedes a collapse, rode.value_estimates)."""
+    played = play(map_name, networks, config, episodes, seed)
+    values = value_estimates(networks, played, config.gamma)
+    return summarize(played, prefix="test_") | {f"test_{k}": v for k, v in values.items()}
 
 
 def directory_sink(root: Path) -> CheckpointSink:

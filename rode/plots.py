@@ -38,6 +38,7 @@ def plot_learning_curves(rows: list[dict], out: str | Path, title: str = "") -> 
         ("win rate", ["battle_won_mean", "test_battle_won_mean"]),
         ("loss", ["td_loss", "role_td_loss"]),
         ("forward-model loss", ["encoder_loss"]),
+        ("greedy Q_tot vs the return that followed", ["test_q_tot_mean", "test_return_to_go_mean"]),
     ]
     fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.2))
     for ax, (name, keys) in zip(axes, panels, strict=True):

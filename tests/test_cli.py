@@ -116,6 +116,7 @@ def test_train_then_eval(tmp_path: Path) -> None:
         "role_td_loss",
         "encoder_loss",
         "q_taken_mean",
+        "test_overestimate",
         "role_counts",
         "steps_per_s",
     }
@@ -129,12 +130,15 @@ def test_train_then_eval(tmp_path: Path) -> None:
         f"file://{tmp_path / 'reg'}",
         "--episodes",
         "4",
+        "--values",
         "--json",
         cwd=tmp_path,
     )
     assert ev.returncode == 0, ev.stderr
     out = json.loads(ev.stdout)
     assert {"episodes", "battle_won_mean", "return_mean"} <= set(out)
+    assert out["value_episodes"] == 4  # toy episodes all end, so every one is compared
+    assert out["overestimate"] == pytest.approx(out["q_tot_mean"] - out["return_to_go_mean"])
     assert out["episodes"] == 4
     assert 0.0 <= out["return_mean"] <= 10.0 and 0.0 <= out["battle_won_mean"] <= 1.0
 

@@ -43,6 +43,7 @@ RAY_GAUGES = {
     "rode_test_win_rate",
     "rode_train_return",
     "rode_test_return",
+    "rode_test_overestimate",
     "rode_td_loss",
     "rode_role_td_loss",
     "rode_encoder_loss",
@@ -374,6 +375,40 @@ def test_dashboard_and_rule_promql_parses(tmp_path: Path) -> None:
     ]:
         names = metric_names(rule["expr"])
         assert names <= exported_ray_names() | clustering_names() | {"up"}, rule["alert"]
+
+
+def test_values_diverging_alert_fires_on_a_sustained_overestimate_only(tmp_path: Path) -> None:
+    """promtool's rule unit test: 12 for 40 minutes fires, a calibrated run (-1) never does."""
+    promtool = need("promtool", "prometheus")
+    series = [
+        {"series": 'ray_rode_test_overestimate{run="diverged"}', "values": "12x40"},
+        {"series": 'ray_rode_test_overestimate{run="calibrated"}', "values": "-1x40"},
+    ]
+    alert = {
+        "exp_labels": {"severity": "warning", "run": "diverged"},
+        "exp_annotations": {
+            "summary": "rode run diverged: greedy Q_tot exceeds the return by 12: the values "
+            "are diverging"
+        },
+    }
+    tests = {
+        "rule_files": [str(DEPLOY / "prometheus" / "rules.yml")],
+        "evaluation_interval": "1m",
+        "tests": [
+            {
+                "interval": "1m",
+                "input_series": series,
+                "alert_rule_test": [
+                    {"eval_time": "20m", "alertname": "RodeValuesDiverging", "exp_alerts": []},
+                    {"eval_time": "35m", "alertname": "RodeValuesDiverging", "exp_alerts": [alert]},
+                ],
+            }
+        ],
+    }
+    path = tmp_path / "values_test.yml"
+    path.write_text(yaml.safe_dump(tests))
+    r = run([promtool, "test", "rules", str(path)])
+    assert r.returncode == 0, r.stdout + r.stderr
 
 
 def _containers(pod_template: dict) -> list[dict]:

@@ -83,6 +83,10 @@ def test_queue_stops_with_a_checkpoint_and_continues(
     fits = (run_dir / "role_fits.jsonl").read_text().splitlines()
     assert json.loads(fits[0])["env_steps"] >= 1000
     assert (run_dir / "resume").is_dir()  # what a later session resumes from
+    values = tmp_path / "values"
+    reproduce.cmd_values(argparse.Namespace(queue=queue, experiments=["toy"], out=values))
+    (row,) = json.loads((values / "values.json").read_text())
+    assert row["run"] == run.name and row["env_steps"] == first and row["value_episodes"] == 32
 
     # A later session: the registry is gone, the run dir (kept in git) is not.
     later = reproduce.Queue(queue.root, f"file://{tmp_path}/registry2")
@@ -94,6 +98,13 @@ def test_queue_stops_with_a_checkpoint_and_continues(
     rows = [json.loads(x) for x in (run_dir / "metrics.jsonl").open()]
     assert rows[-1]["env_steps"] == first + 1000
     assert len(reproduce.open_registry(later.registry).list(run.name)) <= reproduce.KEEP_VERSIONS
+
+    reproduce.cmd_values(argparse.Namespace(queue=later, experiments=["toy"], out=values))
+    kept = json.loads((values / "values.json").read_text())  # the earlier row stays
+    assert [(r["run"], r["env_steps"]) for r in kept] == [
+        (run.name, first),
+        (run.name, first + 1000),
+    ]
 
     finished = dataclasses.replace(run, steps=first + 1000)  # same name, budget reached
     later.keep_for_later(finished)

@@ -56,3 +56,14 @@ groups:
           severity: warning
         annotations:
           summary: "rode run {{ $labels.run }}: p90 policy lag {{ $value }} versions (> 8)"
+
+      - alert: RodeValuesDiverging
+        # Greedy Q_tot above the discounted return that followed, averaged over the steps of
+        # the evaluation episodes. Runs that learned stayed within -2.4..0 of it; the two runs
+        # whose values diverged and never won were at +11 and +14 (README, Results).
+        expr: max by (run) (ray_rode_test_overestimate) > 5
+        for: 30m
+        labels:
+          severity: warning
+        annotations:
+          summary: "rode run {{ $labels.run }}: greedy Q_tot exceeds the return by {{ $value }}: the values are diverging"

@@ -11,9 +11,11 @@ import json
 from rode.checkpoint import CheckpointError
 from rode.config import Config, ConfigError, apply
 from rode.envs.registry import UnknownEnvError, make_env
-from rode.local_trainer import evaluate
+from rode.local_trainer import play
 from rode.networks import RodeNetworks
+from rode.reporting import summarize
 from rode.transfer import TransferError, saved_spec, transfer_networks
+from rode.value_estimates import value_estimates
 from services.commands.train import DEFAULT_REGISTRY
 from services.errors import UsageError
 from services.registry import RegistryError, load_checkpoint
@@ -30,6 +32,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=12345)
     p.add_argument("--registry", default=DEFAULT_REGISTRY)
     p.add_argument("--artifacts")
+    p.add_argument(
+        "--values",
+        action="store_true",
+        help="also compare Q_tot of the actions played with the discounted return that followed",
+    )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=run)
 
@@ -59,15 +66,21 @@ def run(args: argparse.Namespace) -> int:
                 f"cannot play the {saved.name} checkpoint on {map_name}: {exc}"
             ) from None
         transferred_from = saved.name
-    result = evaluate(map_name, networks, config, args.episodes, args.seed)
+        if args.values:
+            raise UsageError(
+                f"--values needs the checkpoint's own mixer, which does not transfer to "
+                f"{map_name} (its state size differs); leave --values out"
+            )
+    episodes = play(map_name, networks, config, args.episodes, args.seed)
     out = {
         "map": map_name,
+        "env_steps": ckpt.metadata.get("env_steps"),  # how long the policy trained
         "transferred_from": transferred_from,
         "episodes": args.episodes,
-        "battle_won_mean": result["test_battle_won_mean"],
-        "return_mean": result["test_return_mean"],
-        "ep_length_mean": result["test_ep_length_mean"],
+        **summarize(episodes),
     }
+    if args.values:
+        out |= value_estimates(networks, episodes, config.gamma)
     if args.json:
         print(json.dumps(out))
     else:
@@ -76,4 +89,17 @@ def run(args: argparse.Namespace) -> int:
             f"{args.episodes} greedy episodes on {map_name}{source}: win rate "
             f"{out['battle_won_mean']:.3f}, return {out['return_mean']:.3f}"
         )
+        if args.values:
+            print(_values_line(out))
     return 0
+
+
+def _values_line(out: dict) -> str:
+    if not out["value_episodes"]:
+        return "values: no episode ended before the time limit, so no return to compare with"
+    return (
+        f"values over the {out['value_episodes']} episodes that ended: Q_tot "
+        f"{out['q_tot_mean']:.3f} against a discounted return of {out['return_to_go_mean']:.3f} "
+        f"(overestimate {out['overestimate']:+.3f}; at the first step "
+        f"{out['overestimate_start']:+.3f})"
+    )

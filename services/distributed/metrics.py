@@ -26,6 +26,7 @@ GAUGES = {
     "rode_test_win_rate": "greedy evaluation win rate",
     "rode_train_return": "return of recent training episodes",
     "rode_test_return": "greedy evaluation return",
+    "rode_test_overestimate": "greedy Q_tot minus the discounted return that followed",
     "rode_td_loss": "action TD loss",
     "rode_role_td_loss": "role TD loss",
     "rode_encoder_loss": "forward-model loss",

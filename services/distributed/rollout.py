@@ -95,4 +95,7 @@ class EvalWorker:
         result = evaluate(self.config.map, self.networks, self.config, episodes, seed)
         metrics.gauge("rode_test_win_rate").set(result["test_battle_won_mean"], tags=self.tags)
         metrics.gauge("rode_test_return").set(result["test_return_mean"], tags=self.tags)
+        if result["test_overestimate"] is not None:  # None: no greedy episode ended
+            gauge = metrics.gauge("rode_test_overestimate")
+            gauge.set(result["test_overestimate"], tags=self.tags)
         return {**result, "test_version": version}

@@ -1,0 +1,53 @@
+"""Are a checkpoint's values right? Q_tot of the actions played against the return that followed.
+
+Q-learning with a max in the target can overestimate until training diverges; the TD loss
+alone does not say so, since a learner can fit its own inflated targets. The direct check
+(van Hasselt et al. 2016, the double-DQN paper) plays the greedy policy and compares, at every
+step t, the mixed value Q_tot(s_t, a_t) with the discounted return G_t = sum_k gamma^k r_{t+k}
+that actually followed. Only episodes that ended (a win or a loss) count: at the time limit
+G_t is cut short while Q_tot rightly counts on more.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from rode.episode_buffer import Episode, collate
+from rode.learner import masked_mean, unroll
+from rode.networks import RodeNetworks, one_hot_last_actions
+
+
+def returns_to_go(reward: torch.Tensor, gamma: float) -> torch.Tensor:
+    """G_t = r_t + gamma G_{t+1} for rewards [B, T] (zero past each episode's end)."""
+    g = torch.zeros_like(reward)
+    later = torch.zeros_like(reward[:, 0])
+    for t in reversed(range(reward.shape[1])):
+        later = reward[:, t] + gamma * later
+        g[:, t] = later
+    return g
+
+
+@torch.no_grad()
+def value_estimates(
+    networks: RodeNetworks, episodes: list[Episode], gamma: float
+) -> dict[str, float | int | None]:
+    """Mean Q_tot, mean G_t and their gap (the overestimate) over the steps of ended episodes,
+    and the gap at t = 0 alone; None where no episode ended."""
+    ended = [e for e in episodes if e.terminated]
+    if not ended:
+        keys = ("q_tot_mean", "return_to_go_mean", "overestimate", "overestimate_start")
+        return {"value_episodes": 0} | dict.fromkeys(keys)
+    b = collate(ended)
+    x = networks.inputs(b.obs, one_hot_last_actions(b.actions, networks.n_actions))
+    h = unroll(networks.policy_encoder, x)[:, :-1]  # [B, T, n, H]: the steps that act
+    q = networks.action_values(h, b.roles[:, :-1])
+    q_taken = q.gather(-1, b.actions.unsqueeze(-1)).squeeze(-1)
+    q_tot = networks.mixer(q_taken, b.state[:, :-1])  # [B, T]
+    g = returns_to_go(b.reward * b.filled, gamma)
+    return {
+        "value_episodes": len(ended),
+        "q_tot_mean": float(masked_mean(q_tot, b.filled)),
+        "return_to_go_mean": float(masked_mean(g, b.filled)),
+        "overestimate": float(masked_mean(q_tot - g, b.filled)),
+        "overestimate_start": float((q_tot[:, 0] - g[:, 0]).mean()),
+    }
