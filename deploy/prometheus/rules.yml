@@ -59,9 +59,10 @@ groups:
 
       - alert: RodeValuesDiverging
         # Greedy Q_tot above the discounted return that followed, averaged over the steps of
-        # the evaluation episodes. Runs that learned stayed within -2.4..0 of it; the two runs
-        # whose values diverged and never won were at +11 and +14 (README, Results).
-        expr: max by (run) (ray_rode_test_overestimate) > 5
+        # the evaluation episodes (rode eval --values). Runs that had learned sat at -2.4 to
+        # +0.6, runs still learning reached +6, and the runs whose values diverged and never
+        # won sat at +11 to +14 (README, Results).
+        expr: max by (run) (ray_rode_test_overestimate) > 10
         for: 30m
         labels:
           severity: warning
