@@ -4,7 +4,7 @@
     python benchmarks/reproduce.py run EXP ... [--parallel 2] [--hours H] [--steps N] [--maps M]
                                                [--seeds S]
     python benchmarks/reproduce.py report EXP ...        # JSON + PNG into benchmarks/results/
-    python benchmarks/reproduce.py values EXP ...        # Q_tot against the return that followed
+    python benchmarks/reproduce.py values EXP ... [--every-version]  # Q_tot against the return
 
 ``--root DIR`` and ``--registry URL`` (before the verb) put run dirs and checkpoints elsewhere.
 
@@ -439,11 +439,22 @@ def _transfer(queue: Queue, run: Run) -> dict[str, dict]:
     return {target: _eval(queue, ref, "--map", target) for target in (run.map, *TRANSFER_TARGETS)}
 
 
+def _checkpoints(queue: Queue, run: Run, every_version: bool) -> list[tuple[str, int]]:
+    """(reference, env steps) of the run's newest registry version (or of every one), else of
+    the checkpoint kept in resume/."""
+    records = open_registry(queue.registry).list(run.name)  # newest first
+    if records:
+        chosen = records if every_version else records[:1]
+        return [(r["ref"], int(r["metadata"]["env_steps"])) for r in chosen]
+    kept = queue.run_dir(run) / "resume"
+    return [(str(kept), int(read_metadata(kept)["env_steps"]))] if kept.is_dir() else []
+
+
 def cmd_values(args: argparse.Namespace) -> None:
     """Greedy Q_tot against the return that followed (``rode eval --values``), for every run
     whose checkpoint is on this machine. Checkpoints do not outlive the machine that trained
     them (only unfinished runs keep one, in resume/), so values.json keeps each row by (run,
-    env steps) and every call adds to it."""
+    env steps) and every call adds the checkpoints it has not measured yet."""
     path: Path = args.out / "values.json"
     rows = (
         {(r["run"], r["env_steps"]): r for r in json.loads(path.read_text())}
@@ -451,11 +462,11 @@ def cmd_values(args: argparse.Namespace) -> None:
         else {}
     )
     for run in _runs(args.experiments):
-        if (ref := args.queue.resume_ref(run)) is None:
-            continue
-        row = {"run": run.name} | _eval(args.queue, ref, "--values")
-        rows[run.name, row["env_steps"]] = row
-        print(f"{run.name} at {row['env_steps']:,}: overestimate {row['overestimate']}")
+        for ref, steps in _checkpoints(args.queue, run, args.every_version):
+            if (run.name, steps) in rows:
+                continue
+            rows[run.name, steps] = row = {"run": run.name} | _eval(args.queue, ref, "--values")
+            print(f"{run.name} at {steps:,}: overestimate {row['overestimate']}", flush=True)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(
         json.dumps(sorted(rows.values(), key=lambda r: (r["run"], r["env_steps"])), indent=1) + "\n"
@@ -663,6 +674,11 @@ def main() -> None:
     p = sub.add_parser("values", help="greedy Q_tot against the return, into values.json")
     p.add_argument("experiments", nargs="*", metavar="EXP", help=ALL_EXPERIMENTS)
     p.add_argument("--out", type=Path, default=RESULTS)
+    p.add_argument(
+        "--every-version",
+        action="store_true",
+        help="every registry version, not only the newest (a run's values over training)",
+    )
     p.set_defaults(func=cmd_values)
     args = ap.parse_args()
     # (argparse rejects an empty nargs="*" list against choices, so these are checked here)

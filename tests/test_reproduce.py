@@ -84,7 +84,8 @@ def test_queue_stops_with_a_checkpoint_and_continues(
     assert json.loads(fits[0])["env_steps"] >= 1000
     assert (run_dir / "resume").is_dir()  # what a later session resumes from
     values = tmp_path / "values"
-    reproduce.cmd_values(argparse.Namespace(queue=queue, experiments=["toy"], out=values))
+    measure = {"experiments": ["toy"], "out": values, "every_version": False}
+    reproduce.cmd_values(argparse.Namespace(queue=queue, **measure))
     (row,) = json.loads((values / "values.json").read_text())
     assert row["run"] == run.name and row["env_steps"] == first and row["value_episodes"] == 32
 
@@ -99,12 +100,17 @@ def test_queue_stops_with_a_checkpoint_and_continues(
     assert rows[-1]["env_steps"] == first + 1000
     assert len(reproduce.open_registry(later.registry).list(run.name)) <= reproduce.KEEP_VERSIONS
 
-    reproduce.cmd_values(argparse.Namespace(queue=later, experiments=["toy"], out=values))
+    reproduce.cmd_values(argparse.Namespace(queue=later, **measure))
     kept = json.loads((values / "values.json").read_text())  # the earlier row stays
     assert [(r["run"], r["env_steps"]) for r in kept] == [
         (run.name, first),
         (run.name, first + 1000),
     ]
+    both = reproduce.open_registry(queue.registry)  # now holds both versions
+    both.save(run.name, reproduce.open_registry(later.registry).load(f"{run.name}@latest"))
+    assert [s for _, s in reproduce._checkpoints(queue, run, every_version=False)] == [first + 1000]
+    every = reproduce._checkpoints(queue, run, every_version=True)
+    assert sorted(s for _, s in every) == [first, first + 1000]
 
     finished = dataclasses.replace(run, steps=first + 1000)  # same name, budget reached
     later.keep_for_later(finished)
