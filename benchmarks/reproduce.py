@@ -55,6 +55,7 @@ sys.path.insert(0, str(ROOT))
 
 from rode.analysis import attack_type_ari, moves_attacks_ari  # noqa: E402
 from rode.checkpoint import read_metadata, write_checkpoint  # noqa: E402
+from rode.plots import plot_value_estimates  # noqa: E402
 from rode.role_action_spaces import fit_role_action_spaces  # noqa: E402
 from services.registry import RegistryError, open_registry  # noqa: E402
 
@@ -471,7 +472,8 @@ def cmd_values(args: argparse.Namespace) -> None:
     path.write_text(
         json.dumps(sorted(rows.values(), key=lambda r: (r["run"], r["env_steps"])), indent=1) + "\n"
     )
-    print(f"wrote {path} ({len(rows)} rows)")
+    plot_value_estimates(list(rows.values()), path.with_suffix(".png"))
+    print(f"wrote {path} ({len(rows)} rows) and {path.with_suffix('.png').name}")
 
 
 def _markdown(table: list[dict]) -> str:

@@ -168,3 +168,31 @@ def plot_role_usage_runs(runs: list[tuple[str, np.ndarray, np.ndarray]], out: st
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
+
+
+def plot_value_estimates(rows: list[dict], out: str | Path) -> None:
+    """Each run's greedy overestimate (Q_tot minus the return that followed) and greedy win
+    rate at the checkpoints measured (``reproduce.py values``), one line per run."""
+    measured = [r for r in rows if r["overestimate"] is not None]
+    runs = sorted({r["run"] for r in measured})
+    fig, (over, win) = plt.subplots(1, 2, figsize=(12, 4.2))
+    for i, run in enumerate(runs):
+        pts = sorted(
+            (r["env_steps"], r["overestimate"], r["battle_won_mean"])
+            for r in measured
+            if r["run"] == run
+        )
+        x, gap, won = zip(*pts, strict=True)
+        colour = plt.get_cmap("tab20")(i % 20)
+        over.plot(x, gap, marker="o", color=colour, label=run)
+        win.plot(x, won, marker="o", color=colour)
+    over.axhline(0.0, color="grey", lw=0.8)
+    over.set_title("greedy Q_tot minus the discounted return that followed")
+    win.set_title("greedy win rate (same episodes)")
+    for ax in (over, win):
+        ax.set_xlabel("env steps")
+    if runs:
+        fig.legend(loc="lower center", ncol=3, fontsize=7)  # below both panels, hiding no point
+    fig.tight_layout(rect=(0, 0.05 + 0.035 * -(-len(runs) // 3), 1, 1))
+    fig.savefig(out, dpi=110)
+    plt.close(fig)

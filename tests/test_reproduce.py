@@ -88,6 +88,7 @@ def test_queue_stops_with_a_checkpoint_and_continues(
     reproduce.cmd_values(argparse.Namespace(queue=queue, **measure))
     (row,) = json.loads((values / "values.json").read_text())
     assert row["run"] == run.name and row["env_steps"] == first and row["value_episodes"] == 32
+    assert (values / "values.png").stat().st_size > 0
 
     # A later session: the registry is gone, the run dir (kept in git) is not.
     later = reproduce.Queue(queue.root, f"file://{tmp_path}/registry2")
