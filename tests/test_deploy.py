@@ -378,13 +378,13 @@ def test_dashboard_and_rule_promql_parses(tmp_path: Path) -> None:
 
 
 def test_values_diverging_alert_fires_on_a_sustained_overestimate_only(tmp_path: Path) -> None:
-    """promtool's rule unit test: 12 for 40 minutes fires; a run still learning (6) or a
-    calibrated one (-1) never does."""
+    """promtool's rule unit test: 12 for 40 minutes fires; a milder gap (6) or a calibrated
+    run (-1) never does."""
     promtool = need("promtool", "prometheus")
     series = [
         {"series": 'ray_rode_test_overestimate{run="diverged"}', "values": "12x40"},
         {"series": 'ray_rode_test_overestimate{run="calibrated"}', "values": "-1x40"},
-        {"series": 'ray_rode_test_overestimate{run="learning"}', "values": "6x40"},
+        {"series": 'ray_rode_test_overestimate{run="milder"}', "values": "6x40"},
     ]
     alert = {
         "exp_labels": {"severity": "warning", "run": "diverged"},
