@@ -426,7 +426,7 @@ def _variant(run_name: str) -> str:
 
 
 def _eval(queue: Queue, ref: str, *options: str) -> dict:
-    """``rode eval REF --json`` on 32 greedy episodes, with ``options``."""
+    """``rode eval REF --json`` on EVAL_EPISODES greedy episodes, with ``options``."""
     cmd = [RODE, "eval", ref, "--json", "--episodes", str(EVAL_EPISODES), *options]
     out = subprocess.run(
         [*cmd, "--registry", queue.registry], check=True, capture_output=True, text=True, cwd=ROOT
