@@ -60,8 +60,8 @@ def evaluate(
     """Greedy results, and how far Q_tot was off the return that followed (a rising gap is
     the value divergence that precedes a collapse, rode.value_estimates)."""
     played = play(map_name, networks, config, episodes, seed)
-    values = value_estimates(networks, played, config.gamma)
-    return summarize(played, prefix="test_") | {f"test_{k}": v for k, v in values.items()}
+    results = summarize(played) | value_estimates(networks, played, config.gamma)
+    return {f"test_{k}": v for k, v in results.items()}
 
 
 def directory_sink(root: Path) -> CheckpointSink:

@@ -24,13 +24,13 @@ from rode.plots import (
 )
 
 
-def summarize(episodes: list[Episode], prefix: str = "") -> dict[str, float]:
+def summarize(episodes: list[Episode]) -> dict[str, float]:
     if not episodes:
         return {}
     return {
-        f"{prefix}return_mean": float(np.mean([e.episode_return for e in episodes])),
-        f"{prefix}battle_won_mean": float(np.mean([e.battle_won for e in episodes])),
-        f"{prefix}ep_length_mean": float(np.mean([e.length for e in episodes])),
+        "return_mean": float(np.mean([e.episode_return for e in episodes])),
+        "battle_won_mean": float(np.mean([e.battle_won for e in episodes])),
+        "ep_length_mean": float(np.mean([e.length for e in episodes])),
     }
 
 

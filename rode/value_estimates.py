@@ -44,10 +44,11 @@ def value_estimates(
     q_taken = q.gather(-1, b.actions.unsqueeze(-1)).squeeze(-1)
     q_tot = networks.mixer(q_taken, b.state[:, :-1])  # [B, T]
     g = returns_to_go(b.reward * b.filled, gamma)
+    q_mean, g_mean = float(masked_mean(q_tot, b.filled)), float(masked_mean(g, b.filled))
     return {
         "value_episodes": len(ended),
-        "q_tot_mean": float(masked_mean(q_tot, b.filled)),
-        "return_to_go_mean": float(masked_mean(g, b.filled)),
-        "overestimate": float(masked_mean(q_tot - g, b.filled)),
+        "q_tot_mean": q_mean,
+        "return_to_go_mean": g_mean,
+        "overestimate": q_mean - g_mean,  # the mean gap over steps: the means' difference
         "overestimate_start": float((q_tot[:, 0] - g[:, 0]).mean()),
     }
