@@ -93,6 +93,10 @@ TRANSFER_SETS = (
     "last_action_input=false",
 )
 TRANSFER_TARGETS = ("corridor_2x", "corridor_3x")
+# TD(lambda) where RODE's and QMIX's values ran away at 1-step targets; 0.3 is pymarl2's
+# lambda for QMIX on this map.
+TD_LAMBDA_MAPS = ("6h_vs_8z",)
+TD_LAMBDA_SETS = ("td_lambda=0.3",)
 EVAL_EPISODES = 32  # greedy episodes of a transfer or values evaluation
 # Every queued run checkpoints often enough that a killed process loses little.
 COMMON_SETS = ("checkpoint_interval=50000",)
@@ -126,14 +130,19 @@ def _grid(
     algos: tuple[str, ...],
     steps: int,
     shared: tuple[str, ...] = (),
+    sets: tuple[str, ...] = (),
 ) -> list[Run]:
     """Seed-major, so a partial pass has every map and algorithm at seed 0 first. ``shared``
-    algorithms are the benchmark's own runs, trained once and reported beside this grid's."""
+    algorithms are the benchmark's own runs, trained once and reported beside this grid's;
+    ``sets`` apply to this grid's runs only."""
     return [
-        Run("benchmark" if a in shared else exp, m, a, s, steps)
+        run
         for s in SEEDS
         for m in maps
-        for a in (*shared, *algos)
+        for run in (
+            *(Run("benchmark", m, a, s, steps) for a in shared),
+            *(Run(exp, m, a, s, steps, sets=sets) for a in algos),
+        )
     ]
 
 
@@ -159,6 +168,9 @@ EXPERIMENTS: dict[str, list[Run]] = {
             Run("benchmark", m, "qmix", s, 1_000_000),
         )
     ],
+    "td_lambda": _grid(
+        "td_lambda", TD_LAMBDA_MAPS, ("rode", "qmix"), 1_000_000, ("rode", "qmix"), TD_LAMBDA_SETS
+    ),
     "interval": [_rode("3s_vs_5z", s, interval=c) for s in SEEDS for c in (3, 5, 7)],
     "outliers": [
         run

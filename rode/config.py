@@ -72,6 +72,9 @@ class Config:
     rms_eps: float = 1e-5
     grad_clip: float = 10.0
     gamma: float = 0.99
+    # TD(lambda) for the action TD (Eq. 6); 0 is the paper's 1-step target. The role TD stays
+    # 1-step over its c-step blocks.
+    td_lambda: float = 0.0
     target_update_interval: int = 200
     batch_size: int = 32
     buffer_size: int = 5000
@@ -124,6 +127,8 @@ class Config:
                 raise ConfigError(f"{key}={getattr(self, key)}: must be 0 (all units) or positive")
         if self.n_roles < 0 or (self.n_roles == 1 and self.uses_roles):
             raise ConfigError(f"n_roles={self.n_roles}: must be 0 (auto) or at least 2")
+        if not 0 <= self.td_lambda <= 1:
+            raise ConfigError(f"td_lambda={self.td_lambda}: must be in [0, 1]")
         if self.batch_size > self.buffer_size:
             raise ConfigError("batch_size must not exceed buffer_size")
         return self

@@ -1,21 +1,26 @@
-"""The action TD (paper Eq. 6) on the packed rows equals it step by step over episodes."""
+"""The action TD (paper Eq. 6, and its TD(lambda) form) on the packed rows equals it step by
+step over episodes."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from rode.config import Config
 from rode.envs.registry import make_env, map_preset
 from rode.episode_buffer import Batch
-from rode.learner import Hidden, Learner
+from rode.learner import Hidden, Learner, lambda_returns
+from rode.value_estimates import returns_to_go
 from services.bench_learner import synthetic_batch
 
 
 def _step_by_step(learner: Learner, b: Batch, h: Hidden, h_tgt: Hidden) -> torch.Tensor:
     """Eq. 6 one (episode, t) at a time, looping over each episode's own length."""
     net, tgt, gamma = learner.networks, learner.target, learner.config.gamma
+    lam = learner.config.td_lambda
     errors = []
     for i, length in enumerate(b.lengths.tolist()):
+        q_tots, targets = [], []
         for s in range(length):
             q = net.action_values(h.policy[i, s], b.roles[i, s])
             q_a = q.gather(-1, b.actions[i, s, :, None]).squeeze(-1)
@@ -24,17 +29,27 @@ def _step_by_step(learner: Learner, b: Batch, h: Hidden, h_tgt: Hidden) -> torch
             a_next = online.masked_fill(~allowed, float("-inf")).argmax(-1, keepdim=True)
             q_next = tgt.action_values(h_tgt.policy[i, s + 1], b.roles[i, s + 1])
             v_next = tgt.mixer(q_next.gather(-1, a_next).squeeze(-1), b.state[i, s + 1])
-            y = b.reward[i, s] + gamma * (1 - b.terminated[i, s]) * v_next
-            errors.append((net.mixer(q_a, b.state[i, s]) - y) ** 2)
+            targets.append((b.reward[i, s], 1 - b.terminated[i, s], v_next))
+            q_tots.append(net.mixer(q_a, b.state[i, s]))
+        later = None  # G_{s+1}: the lambda-return from the next step, none after the last
+        for s in reversed(range(length)):
+            r, alive, v_next = targets[s]
+            blend = v_next if later is None else (1 - lam) * v_next + lam * later
+            later = r + gamma * alive * blend
+            errors.append((q_tots[s] - later) ** 2)
     return torch.stack(errors).mean()
 
 
-def test_action_td_on_filled_steps_equals_the_per_step_loop() -> None:
+@pytest.mark.parametrize(("td_lambda", "skip_padding"), [(0.0, True), (0.6, True), (0.6, False)])
+def test_action_td_on_filled_steps_equals_the_per_step_loop(
+    td_lambda: float, skip_padding: bool
+) -> None:
     name = "toy/rendezvous"
-    config = Config(**map_preset(name), map=name).validate()
+    config = Config(**map_preset(name), map=name, td_lambda=td_lambda).validate()
     spec = make_env(name, 1, seed=0).spec
     torch.manual_seed(5)
     learner = Learner(spec, config)
+    learner.skip_padding = skip_padding
     learner._set_role_masks([[0, 3, 6], [1, 4, 7], [2, 5, 8]])
     learner.target.load_state_dict(learner.networks.state_dict())
     for p in learner.target.parameters():
@@ -51,3 +66,20 @@ def test_action_td_on_filled_steps_equals_the_per_step_loop() -> None:
         )
         expected = _step_by_step(learner, b, h, h_tgt)
     assert abs(td.item() - expected.item()) < 1e-5 * max(1.0, expected.item())
+
+
+def test_lambda_one_is_the_return_to_the_end_and_lambda_zero_the_one_step_target() -> None:
+    reward = torch.tensor([[1.0, 0.0, 2.0, 0.0], [0.5, 1.0, 0.0, 0.0]])
+    terminated = torch.tensor([[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    exists = torch.tensor([[True, True, True, False], [True, True, False, False]])
+    v_next = torch.tensor([[3.0, 4.0, 9.0, 0.0], [6.0, 8.0, 0.0, 0.0]])
+    gamma = 0.9
+    full = lambda_returns(reward, terminated, v_next, exists, gamma, 1.0)
+    # Episode 0 ended in a terminal state: the return to its end, no bootstrap at all.
+    assert torch.allclose(full[0, :3], returns_to_go(reward[:1, :3], gamma)[0])
+    # Episode 1 hit the time limit after 2 steps: it bootstraps on V once, at its last step.
+    cut_short = [0.5 + gamma * (1.0 + gamma * 8.0), 1.0 + gamma * 8.0]
+    assert torch.allclose(full[1, :2], torch.tensor(cut_short))
+    one_step = lambda_returns(reward, terminated, v_next, exists, gamma, 0.0)
+    expected = reward + gamma * (1 - terminated) * v_next
+    assert torch.allclose(one_step[exists], expected[exists])

@@ -43,7 +43,13 @@ def test_strings_are_coerced_to_the_field_type() -> None:
 
 @pytest.mark.parametrize(
     "overrides",
-    [{"algo": "ppo"}, {"ablation": "nothing"}, {"role_return": "mc"}, {"n_roles": 1}],
+    [
+        {"algo": "ppo"},
+        {"ablation": "nothing"},
+        {"role_return": "mc"},
+        {"n_roles": 1},
+        {"td_lambda": 1.5},
+    ],
 )
 def test_validate_rejects_bad_choices(overrides: dict[str, object]) -> None:
     key = next(iter(overrides))

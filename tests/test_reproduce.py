@@ -36,8 +36,12 @@ def test_grids_share_the_benchmark_runs_as_their_baseline() -> None:
     c5 = [r for r in reproduce.EXPERIMENTS["interval"] if r.exp == "benchmark"]
     baseline = [r for r in reproduce.EXPERIMENTS["ablation"] if r.exp == "benchmark"]
     beside_vdn = [r for r in reproduce.EXPERIMENTS["vdn"] if r.algo != "vdn"]
+    td = reproduce.EXPERIMENTS["td_lambda"]
+    beside_td = [r for r in td if r.exp == "benchmark"]
     assert len(c5) == 3 and len(baseline) == 12 and len(beside_vdn) == len(benchmark)
-    assert set(c5 + baseline + beside_vdn) <= benchmark
+    assert len(beside_td) == 6 and all(r.sets == () for r in beside_td)
+    assert all(r.sets == reproduce.TD_LAMBDA_SETS for r in td if r.exp == "td_lambda")
+    assert set(c5 + baseline + beside_vdn + beside_td) <= benchmark
     both = reproduce._runs(["benchmark", "interval"])
     assert len(both) == len(set(both)) == len(benchmark) + 6  # c=3 and c=7 runs only added
     first = reproduce._runs(["benchmark", "interval"], maps=["3s_vs_5z"], seeds=[0])
