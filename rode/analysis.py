@@ -113,9 +113,9 @@ def role_shares(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
 
 def curve_labels(runs: Sequence[dict[str, Any]]) -> list[str]:
     """The curve each run (a run.json dict) belongs to within its map: the algorithm, plus
-    the ablation when there is one, the outlier rule when it is not the paper's, and
+    the ablation when there is one, the outlier rule when it is not the paper's,
     ``c=<role_interval>`` when the role-based runs of that map use different intervals
-    (QMIX and VDN have no roles, so no c)."""
+    (QMIX and VDN have no roles, so no c), and ``TD(lambda)`` when the targets are not 1-step."""
     intervals: dict[str, set[int]] = defaultdict(set)
     for run in runs:
         if run["algo"] == "rode":
@@ -129,5 +129,7 @@ def curve_labels(runs: Sequence[dict[str, Any]]) -> list[str]:
             label += f" {run['config']['outlier_rule']}"
         if run["algo"] == "rode" and len(intervals[run["map"]]) > 1:
             label += f" c={run['config']['role_interval']}"
+        if run["config"].get("td_lambda", 0):
+            label += f" TD({run['config']['td_lambda']:g})"
         labels.append(label)
     return labels

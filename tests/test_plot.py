@@ -135,6 +135,8 @@ def test_curve_labels() -> None:
         run_info("e", map="3m", config={"role_interval": 10}),
         run_info("f", map="3m", algo="vdn"),
         run_info("g", map="3m", config={"role_interval": 5, "outlier_rule": "grow_k"}),
+        run_info("h", map="3m", algo="qmix", config={"td_lambda": 0.3}),
+        run_info("i", map="3m", config={"role_interval": 5, "td_lambda": 0.0}),
     ]
     assert curve_labels(runs) == [
         "rode c=5",
@@ -144,6 +146,8 @@ def test_curve_labels() -> None:
         "rode c=10",
         "vdn",
         "rode grow_k c=5",
+        "qmix TD(0.3)",
+        "rode c=5",
     ]
 
 
