@@ -135,13 +135,17 @@ def test_packed_unroll_equals_one_unroll_where_episodes_have_steps() -> None:
     for e, n in enumerate(steps.tolist()):  # episode e's steps are rows offsets[e] + s
         rows = packed[p.offsets[e] : p.offsets[e] + n]
         assert (rows - whole[e, :n]).abs().max().item() < 1e-6
-    # the transitions (t, t + 1) of every episode, in batch order
+    # The indexing is exact, so it is checked on the packed rows themselves: the unrolls above
+    # run in other batch shapes than ``whole`` and may differ from it in the last bits.
+    # The transitions (t, t + 1) of every episode, in batch order:
     assert p.rows.sum().item() == int((steps - 1).sum())
-    assert torch.equal(packed[p.now], whole[:, :11][p.rows])
-    assert torch.equal(packed[p.now + 1], whole[:, 1:][p.rows])
+    starts = list(zip(p.offsets.tolist(), steps.tolist(), strict=True))
+    assert torch.equal(packed[p.now], torch.cat([packed[o : o + n - 1] for o, n in starts]))
+    assert torch.equal(packed[p.now + 1], torch.cat([packed[o + 1 : o + n] for o, n in starts]))
     # steps past an episode's last read its last step
     at = p.at(packed, torch.tensor([[0, 2, 11]] * 5))
-    assert torch.equal(at[0, 2], whole[0, 2]) and torch.equal(at[4, 2], whole[4, 4])
+    assert torch.equal(at[0, 2], packed[p.offsets[0] + 2])
+    assert torch.equal(at[4, 2], packed[p.offsets[4] + 4])
 
 
 def test_learner_update_is_the_same_with_and_without_padding() -> None:
