@@ -177,9 +177,8 @@ def lambda_returns(
     t = reward.shape[1]
     has_next = F.pad(exists[:, 1:], (0, 1)).float()
     own = (reward + gamma * (1 - terminated) * (1 - lam * has_next) * v_next) * exists  # a_k
-    gap = torch.arange(t, device=reward.device)
-    gap = (gap[None, :] - gap[:, None]).float()  # [t, k] = k - t
-    weights = torch.where(gap >= 0, (gamma * lam) ** gap.clamp(min=0), 0.0)
+    step = torch.arange(t, device=reward.device, dtype=reward.dtype)
+    weights = ((gamma * lam) ** (step[None, :] - step[:, None]).clamp(min=0)).triu()  # [t, k]
     return own @ weights.T
 
 
