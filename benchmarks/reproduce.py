@@ -2,7 +2,7 @@
 
     python benchmarks/reproduce.py list [EXP ...]        # each run: env steps done / budget
     python benchmarks/reproduce.py run EXP ... [--parallel 2] [--hours H] [--steps N] [--maps M]
-                                               [--seeds S]
+                                               [--seeds S] [--algos A]
     python benchmarks/reproduce.py report EXP ...        # JSON + PNG into benchmarks/results/
     python benchmarks/reproduce.py values EXP ... [--every-version]  # Q_tot against the return
 
@@ -55,6 +55,7 @@ sys.path.insert(0, str(ROOT))
 
 from rode.analysis import attack_type_ari, moves_attacks_ari  # noqa: E402
 from rode.checkpoint import read_metadata, write_checkpoint  # noqa: E402
+from rode.config import ALGOS  # noqa: E402
 from rode.plots import plot_value_estimates  # noqa: E402
 from rode.role_action_spaces import fit_role_action_spaces  # noqa: E402
 from services.registry import RegistryError, open_registry  # noqa: E402
@@ -258,14 +259,19 @@ class Queue:
 
 
 def _runs(
-    names: list[str], maps: list[str] | None = None, seeds: list[int] | None = None
+    names: list[str],
+    maps: list[str] | None = None,
+    seeds: list[int] | None = None,
+    algos: list[str] | None = None,
 ) -> list[Run]:
     """The named grids' runs in order, each once (grids share their baseline runs)."""
     runs = [r for n in names or list(EXPERIMENTS) for r in EXPERIMENTS[n]]
     return [
         r
         for r in dict.fromkeys(runs)
-        if (not maps or r.map in maps) and (seeds is None or r.seed in seeds)
+        if (not maps or r.map in maps)
+        and (seeds is None or r.seed in seeds)
+        and (not algos or r.algo in algos)
     ]
 
 
@@ -277,7 +283,7 @@ def cmd_list(args: argparse.Namespace) -> None:
         for algo in {a for _, a in speeds}
     }
     measured, guessed, to_go, n_guessed, unknown = 0.0, 0.0, 0, 0, 0
-    for run in _runs(args.experiments, args.maps, args.seeds):
+    for run in _runs(args.experiments, args.maps, args.seeds, args.algos):
         steps = args.queue.done_steps(run)
         mark = "done" if steps >= run.steps else ("part" if steps else "todo")
         print(f"{mark}  {steps:>9,d}/{run.steps:>9,d}  {run.name}")
@@ -328,7 +334,7 @@ def _last_progress(log: Path) -> str:
 def cmd_run(args: argparse.Namespace) -> None:
     deadline = time.time() + args.hours * 3600 if args.hours else float("inf")
     queue: Queue = args.queue
-    grid = _runs(args.experiments, args.maps, args.seeds)
+    grid = _runs(args.experiments, args.maps, args.seeds, args.algos)
     pending = [r for r in grid if queue.done_steps(r) < _budget(r, args.steps)]
     print(f"{len(pending)} runs to go; --parallel {args.parallel}", flush=True)
     stopping = False
@@ -659,6 +665,20 @@ def _wall_seconds(rows: list[dict], start: int = 0) -> float:
 ALL_EXPERIMENTS = f"experiments (default: all): {', '.join(EXPERIMENTS)}"
 
 
+def _add_filters(p: argparse.ArgumentParser) -> None:
+    """The options that pick runs out of the named grids (list and run share them)."""
+    p.add_argument("--maps", nargs="+", help="only runs on these maps")
+    p.add_argument(
+        "--seeds", nargs="+", type=int, help="only these seeds (say, 0 everywhere first)"
+    )
+    p.add_argument(
+        "--algos",
+        nargs="+",
+        choices=ALGOS,
+        help="only these algorithms (say, the short QMIX runs where a session has an hour left)",
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", type=Path, default=QUEUE, help="run dirs (kept in git)")
@@ -666,20 +686,14 @@ def main() -> None:
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("list", help="each run's env steps against its budget")
     p.add_argument("experiments", nargs="*", metavar="EXP", help=ALL_EXPERIMENTS)
-    p.add_argument("--maps", nargs="+", help="only runs on these maps")
-    p.add_argument(
-        "--seeds", nargs="+", type=int, help="only these seeds (say, 0 everywhere first)"
-    )
+    _add_filters(p)
     p.set_defaults(func=cmd_list)
     p = sub.add_parser("run", help="run or continue the grid's unfinished runs")
     p.add_argument("experiments", nargs="+", choices=list(EXPERIMENTS))
     p.add_argument("--parallel", type=int, default=2, help="runs at once (one core each)")
     p.add_argument("--hours", type=float, help="stop every run (with a checkpoint) after this")
     p.add_argument("--steps", type=int, help="cap every budget (a first pass)")
-    p.add_argument("--maps", nargs="+", help="only runs on these maps")
-    p.add_argument(
-        "--seeds", nargs="+", type=int, help="only these seeds (say, 0 everywhere first)"
-    )
+    _add_filters(p)
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("report", help="figures and tables into benchmarks/results/reproduce")
     p.add_argument("experiments", nargs="*", metavar="EXP", help=ALL_EXPERIMENTS)

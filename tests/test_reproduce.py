@@ -51,10 +51,13 @@ def test_grids_share_the_benchmark_runs_as_their_baseline() -> None:
         "interval-rode-c3-3s_vs_5z-s0",
         "interval-rode-c7-3s_vs_5z-s0",
     ]
+    qmix = reproduce._runs(["td_lambda"], seeds=[2], algos=["qmix"])
+    assert [r.name for r in qmix] == ["benchmark-qmix-6h_vs_8z-s2", "td_lambda-qmix-6h_vs_8z-s2"]
 
 
 def _queue(queue: object, **kw: object) -> None:
     args = {"queue": queue, "experiments": ["toy"], "parallel": 1, "maps": None, "seeds": None}
+    args |= {"algos": None}
     args |= {"hours": None, "steps": None}
     reproduce.cmd_run(argparse.Namespace(**{**args, **kw}))
 
@@ -161,6 +164,10 @@ def test_list_defaults_to_every_experiment_and_names_an_unknown_one(
         lines[-1]
         == f"{n} runs to go: about 0.0 run-hours, and {n} runs of an algorithm not measured yet"
     )
+    monkeypatch.setattr(sys, "argv", [*root, "list", "--seeds", "0", "--algos", "vdn"])
+    reproduce.main()
+    vdn = [line.split()[-1] for line in capsys.readouterr().out.splitlines()[:-1]]
+    assert vdn == [r.name for r in reproduce._runs([], seeds=[0]) if r.algo == "vdn"] != []
     monkeypatch.setattr(sys, "argv", [*root, "list", "nope"])
     with pytest.raises(SystemExit) as exit_:
         reproduce.main()
@@ -197,7 +204,7 @@ def test_list_estimates_what_is_left_from_the_speeds_logged_so_far(
     rows = [{"env_steps": s, "steps_per_s": 250.0} for s in (250_000, 500_000)]
     (queue.run_dir(run) / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     args = argparse.Namespace(queue=queue, experiments=["benchmark", "outliers"], seeds=[0])
-    reproduce.cmd_list(argparse.Namespace(**vars(args), maps=["5m_vs_6m", "3s_vs_5z"]))
+    reproduce.cmd_list(argparse.Namespace(**vars(args), maps=["5m_vs_6m", "3s_vs_5z"], algos=None))
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == f"part    500,000/1,000,000  {run.name}"
     # 5m_vs_6m: RODE's 500K + grow_k's 1M at 250 steps/s; 3s_vs_5z RODE's 1M at the same
