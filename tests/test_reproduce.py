@@ -57,8 +57,7 @@ def test_grids_share_the_benchmark_runs_as_their_baseline() -> None:
 
 def _queue(queue: object, **kw: object) -> None:
     args = {"queue": queue, "experiments": ["toy"], "parallel": 1, "maps": None, "seeds": None}
-    args |= {"algos": None}
-    args |= {"hours": None, "steps": None}
+    args |= {"algos": None, "hours": None, "steps": None}
     reproduce.cmd_run(argparse.Namespace(**{**args, **kw}))
 
 
