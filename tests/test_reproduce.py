@@ -56,9 +56,17 @@ def test_grids_share_the_benchmark_runs_as_their_baseline() -> None:
 
 
 def _queue(queue: object, **kw: object) -> None:
-    args = {"queue": queue, "experiments": ["toy"], "parallel": 1, "maps": None, "seeds": None}
-    args |= {"algos": None, "hours": None, "steps": None}
-    reproduce.cmd_run(argparse.Namespace(**{**args, **kw}))
+    args = {
+        "queue": queue,
+        "experiments": ["toy"],
+        "parallel": 1,
+        "maps": None,
+        "seeds": None,
+        "algos": None,
+        "hours": None,
+        "steps": None,
+    }
+    reproduce.cmd_run(argparse.Namespace(**(args | kw)))
 
 
 def test_queue_stops_with_a_checkpoint_and_continues(
