@@ -14,7 +14,7 @@ from rode.envs.registry import UnknownEnvError, make_env
 
 @pytest.mark.parametrize(
     ("name", "n", "obs", "state", "actions"),
-    [("mpe2/simple_spread_v3", 3, 18, 54, 5), ("mpe2/simple_reference_v3", 2, 21, 42, 50)],
+    [("mpe2/simple_spread_v4", 3, 18, 54, 5), ("mpe2/simple_reference_v3", 2, 21, 42, 50)],
 )
 def test_mpe2_shapes(name: str, n: int, obs: int, state: int, actions: int) -> None:
     env = make_env(name, 2, seed=0)
@@ -38,7 +38,7 @@ def test_mpe2_shapes(name: str, n: int, obs: int, state: int, actions: int) -> N
 
 def test_mpe2_reset_semantics() -> None:
     """Until the limit obs == final_obs; on done, final_* is the last step, obs the new episode."""
-    env = make_env("mpe2/simple_spread_v3", 2, seed=0)
+    env = make_env("mpe2/simple_spread_v4", 2, seed=0)
     env.reset()
     rng = np.random.default_rng(0)
     for t in range(25):
@@ -57,7 +57,7 @@ def test_mpe2_reset_semantics() -> None:
 
 
 def test_mpe2_same_seed_same_episode() -> None:
-    a, b = make_env("mpe2/simple_spread_v3", 2, seed=5), make_env("mpe2/simple_spread_v3", 2, 5)
+    a, b = make_env("mpe2/simple_spread_v4", 2, seed=5), make_env("mpe2/simple_spread_v4", 2, 5)
     np.testing.assert_array_equal(a.reset().obs, b.reset().obs)
 
 

@@ -82,7 +82,7 @@ def test_roles_and_actions_on_rendezvous(epsilon: float) -> None:
 
 @pytest.mark.parametrize("epsilon", [1.0, 0.2])
 def test_roles_and_actions_on_mpe2_through_adapter(epsilon: float) -> None:
-    env = make_env("mpe2/simple_spread_v3", 2, seed=0)
+    env = make_env("mpe2/simple_spread_v4", 2, seed=0)
     # 5 actions: clusters {0,1}, {2,3} and the outlier {4}, which joins both roles.
     learner = fitted_learner(env.spec, [[0, 1], [2, 3], [4]])
     assert sorted(learner.role_action_spaces) == [[0, 1, 4], [2, 3, 4]]

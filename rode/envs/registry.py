@@ -1,7 +1,7 @@
 """One place that turns an environment name into a ``BatchedEnv``.
 
 Names: a built-in skirmish map (``3m``, ``corridor``, or ``skirmish/3m-v0``), a built-in toy task
-(``toy/...``), or a PettingZoo module path such as ``mpe2/simple_spread_v3``.
+(``toy/...``), or a PettingZoo module path such as ``mpe2/simple_spread_v4``.
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ def known_names() -> list[str]:
     """Every built-in name, for error messages and ``rode maps``."""
     from rode.envs import skirmish, toy
 
-    return [*skirmish.MAPS, *toy.TASKS, "<pettingzoo module, e.g. mpe2/simple_spread_v3>"]
+    return [*skirmish.MAPS, *toy.TASKS, "<pettingzoo module, e.g. mpe2/simple_spread_v4>"]
 
 
 def map_preset(name: str) -> dict[str, Any]:
