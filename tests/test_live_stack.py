@@ -281,4 +281,11 @@ def test_every_panel_returns_data(stack: Stack) -> None:
     )
     print(f"\nrun {name}, panels:\n{table}")
     assert not down, f"scrape targets not up: {down}"
-    assert not missing, f"panels without data {SCRAPE_WAIT_S}s after the job:\n{table}"
+    jobs = {t["labels"]["job"] for t in targets}
+    assert {"ray", "clustering"} <= jobs, f"no active target for ray or clustering: {jobs}"
+    # The names Prometheus holds show a renamed series at once (an exporter once added "_1").
+    names = _get(f"{stack.prometheus}/api/v1/label/__name__/values")["data"]
+    held = ", ".join(n for n in names if "rode" in n)
+    assert not missing, (
+        f"panels without data {SCRAPE_WAIT_S}s after the job:\n{table}\nrode series held: {held}"
+    )
