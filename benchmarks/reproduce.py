@@ -11,13 +11,14 @@
 Every run is one ``rode train --local`` process. Its run dir, ``benchmarks/queue/<exp>/<run>``,
 is kept in git (metrics.jsonl, run.json, role_fits.jsonl; logs and PNGs are ignored), and its
 checkpoints go to the file registry ``runs/reproduce/registry``. Sessions end and processes
-with them, so when a run stops short of its budget the queue also writes its latest checkpoint
-to ``<run dir>/resume/``: the queue's memory across machines. A run continues from the
-registry, else from ``resume/``; it is done when it has logged its budget (``resume/`` is
-then deleted). At the ``--hours`` deadline (or on Ctrl-C) the queue sends its children
-SIGTERM once; they save a checkpoint and exit, so the same command continues the grid later.
-Each run dir is locked (``queue.lock``) while a child trains it, so a second queue started
-in another shell skips that run instead of training it twice.
+with them, so the queue also copies each run's latest checkpoint to ``<run dir>/resume/`` as
+soon as the child saves it: the queue's memory across machines, which a lost machine costs at
+most one checkpoint interval of. A run continues from the registry, else from ``resume/``; it
+is done when it has logged its budget (``resume/`` is then deleted). At the ``--hours``
+deadline (or on Ctrl-C) the queue sends its children SIGTERM once; they save a checkpoint and
+exit, so the same command continues the grid later. Each run dir is locked (``queue.lock``)
+while a child trains it, so a second queue started in another shell skips that run instead of
+training it twice.
 ``--steps`` caps every budget for a first pass; running again without it extends the same
 runs to the full budget.
 
@@ -243,19 +244,28 @@ class Queue:
 
     def keep_for_later(self, run: Run) -> None:
         """After a child exits: the latest checkpoint into resume/ unless the run is done."""
-        kept = self.run_dir(run) / "resume"
-        registry = open_registry(self.registry)
-        saved = self._latest(run) is not None
-        if saved:
-            registry.gc(run.name, KEEP_VERSIONS)
+        if self._latest(run) is not None:
+            open_registry(self.registry).gc(run.name, KEEP_VERSIONS)
         if self.done_steps(run) >= run.steps and not run.keep_checkpoint:
-            shutil.rmtree(kept, ignore_errors=True)
-        elif saved:
-            fresh = kept.with_name("resume.tmp")
-            shutil.rmtree(fresh, ignore_errors=True)
-            write_checkpoint(fresh, registry.load(f"{run.name}@latest"))
-            shutil.rmtree(kept, ignore_errors=True)
-            fresh.rename(kept)
+            shutil.rmtree(self.run_dir(run) / "resume", ignore_errors=True)
+        else:
+            self.refresh_resume(run)
+
+    def refresh_resume(self, run: Run) -> None:
+        """The registry's latest checkpoint into resume/ if it is newer than the one there.
+
+        The queue calls this while its children train too, so a machine lost mid-run (a session
+        cut off, say) costs one checkpoint interval of training, not everything since the start.
+        """
+        latest = self._latest(run)
+        kept = self.run_dir(run) / "resume"
+        if latest is None or (kept.is_dir() and int(read_metadata(kept)["env_steps"]) >= latest):
+            return
+        fresh = kept.with_name("resume.tmp")
+        shutil.rmtree(fresh, ignore_errors=True)
+        write_checkpoint(fresh, open_registry(self.registry).load(f"{run.name}@latest"))
+        shutil.rmtree(kept, ignore_errors=True)
+        fresh.rename(kept)
 
 
 def _runs(
@@ -387,6 +397,8 @@ def _drive(
                 )
             active[child] = (run, lock)
         time.sleep(2.0)
+        for run, _ in active.values():
+            queue.refresh_resume(run)
         for proc in [p for p in active if p.poll() is not None]:
             run, lock = active.pop(proc)
             queue.keep_for_later(run)

@@ -7,10 +7,12 @@ import dataclasses
 import importlib.util
 import json
 import sys
+import time
 from pathlib import Path
 
 import pytest
 
+from rode.checkpoint import read_metadata
 from rode.config import build_config, parse_sets
 from rode.envs.registry import map_preset
 
@@ -139,6 +141,41 @@ def test_queue_stops_with_a_checkpoint_and_continues(
     assert run.name in (out / "toy" / "summary.md").read_text()
     assert (out / "toy" / "learning_curves.json").exists()
     assert (out / "toy" / "learning_curves.png").stat().st_size > 0
+
+
+# Stands in for ``rode train``: saves two checkpoints, then trains on until it is stopped.
+_CHECKPOINTING_CHILD = """
+import sys, time
+from rode.checkpoint import Checkpoint
+from services.registry import open_registry
+registry = open_registry(sys.argv[1])
+for steps in (1000, 2000):
+    registry.save(sys.argv[2], Checkpoint({"env_steps": steps}))
+time.sleep(120)
+"""
+
+
+def test_resume_follows_each_checkpoint_while_the_child_trains(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A machine lost mid-run (no SIGTERM, no exit) still leaves the last checkpoint in git."""
+    run = reproduce.Run("toy", "toy/rendezvous", "rode", 0, 10_000)
+    queue = reproduce.Queue(tmp_path / "queue", f"file://{tmp_path}/registry")
+    child = [sys.executable, "-c", _CHECKPOINTING_CHILD, queue.registry, run.name]
+    monkeypatch.setattr(reproduce.Queue, "command", lambda self, run, steps: child)
+    resume = queue.run_dir(run) / "resume"
+    seen: list[int] = []  # resume/'s steps at each look, all while the child runs
+
+    def resume_has_the_last_checkpoint() -> bool:
+        if resume.is_dir():
+            seen.append(int(read_metadata(resume)["env_steps"]))
+        return seen[-1:] == [2000]
+
+    args = argparse.Namespace(parallel=1, steps=None)
+    deadline = time.time() + 60  # the fallback: without the copy, only the exit writes resume/
+    reproduce._drive(queue, [run], args, deadline, stopping=resume_has_the_last_checkpoint)
+    assert seen[-1:] == [2000] and seen == sorted(seen)
+    assert int(read_metadata(resume)["env_steps"]) == 2000
 
 
 def test_a_run_another_queue_holds_is_skipped_not_trained_twice(
