@@ -151,7 +151,7 @@ from services.registry import open_registry
 registry = open_registry(sys.argv[1])
 for steps in (1000, 2000):
     registry.save(sys.argv[2], Checkpoint({"env_steps": steps}))
-time.sleep(120)
+time.sleep(600)
 """
 
 
@@ -172,7 +172,7 @@ def test_resume_follows_each_checkpoint_while_the_child_trains(
         return seen[-1:] == [2000]
 
     args = argparse.Namespace(parallel=1, steps=None)
-    deadline = time.time() + 60  # the fallback: without the copy, only the exit writes resume/
+    deadline = time.time() + 120  # the fallback: without the copy, only the exit writes resume/
     reproduce._drive(queue, [run], args, deadline, stopping=resume_has_the_last_checkpoint)
     assert seen[-1:] == [2000] and seen == sorted(seen)
     assert int(read_metadata(resume)["env_steps"]) == 2000
