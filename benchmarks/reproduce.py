@@ -214,19 +214,23 @@ class Queue:
             return None
         return int(record["metadata"]["env_steps"])
 
+    def kept(self, run: Run) -> Path:
+        """resume/: the checkpoint kept in the run dir (in git) for a later session."""
+        return self.run_dir(run) / "resume"
+
+    def kept_steps(self, run: Run) -> int | None:
+        kept = self.kept(run)
+        return int(read_metadata(kept)["env_steps"]) if kept.is_dir() else None
+
     def resume_ref(self, run: Run) -> str | None:
         """The registry's latest version, else the checkpoint kept in the run dir."""
         if self._latest(run) is not None:
             return f"{run.name}@latest"
-        kept = self.run_dir(run) / "resume"
-        return str(kept) if kept.is_dir() else None
+        return str(self.kept(run)) if self.kept(run).is_dir() else None
 
     def done_steps(self, run: Run) -> int:
         """Env steps reached: the latest checkpoint's, or the last logged row's."""
-        steps = [self._latest(run) or 0]
-        kept = self.run_dir(run) / "resume"
-        if kept.is_dir():
-            steps.append(int(read_metadata(kept)["env_steps"]))
+        steps = [self._latest(run) or 0, self.kept_steps(run) or 0]
         metrics = self.run_dir(run) / "metrics.jsonl"
         if metrics.exists() and (lines := metrics.read_text().splitlines()):
             steps.append(int(json.loads(lines[-1])["env_steps"]))
@@ -247,7 +251,7 @@ class Queue:
         if self._latest(run) is not None:
             open_registry(self.registry).gc(run.name, KEEP_VERSIONS)
         if self.done_steps(run) >= run.steps and not run.keep_checkpoint:
-            shutil.rmtree(self.run_dir(run) / "resume", ignore_errors=True)
+            shutil.rmtree(self.kept(run), ignore_errors=True)
         else:
             self.refresh_resume(run)
 
@@ -257,10 +261,10 @@ class Queue:
         The queue calls this while its children train too, so a machine lost mid-run (a session
         cut off, say) costs one checkpoint interval of training, not everything since the start.
         """
-        latest = self._latest(run)
-        kept = self.run_dir(run) / "resume"
-        if latest is None or (kept.is_dir() and int(read_metadata(kept)["env_steps"]) >= latest):
+        latest, kept_steps = self._latest(run), self.kept_steps(run)
+        if latest is None or (kept_steps is not None and kept_steps >= latest):
             return
+        kept = self.kept(run)
         fresh = kept.with_name("resume.tmp")
         shutil.rmtree(fresh, ignore_errors=True)
         write_checkpoint(fresh, open_registry(self.registry).load(f"{run.name}@latest"))
@@ -477,8 +481,8 @@ def _checkpoints(queue: Queue, run: Run, every_version: bool) -> list[tuple[str,
     if records:
         chosen = records if every_version else records[:1]
         return [(r["ref"], int(r["metadata"]["env_steps"])) for r in chosen]
-    kept = queue.run_dir(run) / "resume"
-    return [(str(kept), int(read_metadata(kept)["env_steps"]))] if kept.is_dir() else []
+    steps = queue.kept_steps(run)
+    return [] if steps is None else [(str(queue.kept(run)), steps)]
 
 
 def cmd_values(args: argparse.Namespace) -> None:
