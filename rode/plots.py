@@ -175,7 +175,11 @@ def plot_value_estimates(rows: list[dict], out: str | Path) -> None:
     rate at the checkpoints measured (``reproduce.py values``), one line per run."""
     measured = [r for r in rows if r["overestimate"] is not None]
     runs = sorted({r["run"] for r in measured})
-    fig, (over, win) = plt.subplots(1, 2, figsize=(12, 4.2))
+    # The legend goes below both panels, hiding no point; the figure grows by its rows
+    # (about 0.16 in each at fontsize 7) so the panels keep their height however many runs.
+    legend_in = 0.3 + 0.16 * -(-len(runs) // 3) if runs else 0.0
+    height = 4.2 + legend_in
+    fig, (over, win) = plt.subplots(1, 2, figsize=(12, height))
     for i, run in enumerate(runs):
         pts = sorted(
             (r["env_steps"], r["overestimate"], r["battle_won_mean"])
@@ -184,15 +188,17 @@ def plot_value_estimates(rows: list[dict], out: str | Path) -> None:
         )
         x, gap, won = zip(*pts, strict=True)
         colour = plt.get_cmap("tab20")(i % 20)
-        over.plot(x, gap, marker="o", color=colour, label=run)
-        win.plot(x, won, marker="o", color=colour)
+        # tab20 repeats after 20 runs; the dash pattern tells the repeats apart.
+        style = ("-", "--", ":")[i // 20 % 3]
+        over.plot(x, gap, marker="o", color=colour, linestyle=style, label=run)
+        win.plot(x, won, marker="o", color=colour, linestyle=style)
     over.axhline(0.0, color="grey", lw=0.8)
     over.set_title("greedy Q_tot minus the discounted return that followed")
     win.set_title("greedy win rate (same episodes)")
     for ax in (over, win):
         ax.set_xlabel("env steps")
     if runs:
-        fig.legend(loc="lower center", ncol=3, fontsize=7)  # below both panels, hiding no point
-    fig.tight_layout(rect=(0, 0.05 + 0.035 * -(-len(runs) // 3), 1, 1))
+        fig.legend(loc="lower center", ncol=3, fontsize=7)
+    fig.tight_layout(rect=(0, legend_in / height, 1, 1))
     fig.savefig(out, dpi=110)
     plt.close(fig)

@@ -126,6 +126,32 @@ def test_a_label_keeps_its_colour_in_every_panel(
     assert colours[0]["rode"] == colours[1]["rode"] != colours[0]["qmix"]
 
 
+def test_value_estimates_legend_sits_below_the_panels_for_many_runs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import matplotlib.pyplot as plt
+
+    from rode import plots
+
+    monkeypatch.setattr(plots.plt, "close", lambda fig: None)  # keep the figure to read it
+    rows = [
+        {"run": f"ablation-rode-full_no_repr-3s5z_vs_3s6z-s{i:02d}", "env_steps": s}
+        | {"overestimate": 0.1 * i, "battle_won_mean": 0.5}
+        for i in range(63)
+        for s in (500_000, 1_000_000)
+    ]
+    plots.plot_value_estimates(rows, tmp_path / "values.png")
+    fig = plt.gcf()
+    fig.canvas.draw()
+    legend = fig.legends[0].get_window_extent()
+    panels = [ax.get_tightbbox() for ax in fig.axes]
+    heights_in = [ax.get_position().height * fig.get_figheight() for ax in fig.axes]
+    plt.close("all")
+    assert legend.y0 >= 0
+    assert legend.y1 <= min(p.y0 for p in panels)
+    assert min(heights_in) >= 2.5  # the panels keep their height however long the legend
+
+
 def test_curve_labels() -> None:
     runs = [
         run_info("a", config={"role_interval": 5}),
