@@ -177,7 +177,8 @@ def plot_value_estimates(rows: list[dict], out: str | Path) -> None:
     runs = sorted({r["run"] for r in measured})
     # The legend goes below both panels, hiding no point; the figure grows by its rows
     # (about 0.16 in each at fontsize 7) so the panels keep their height however many runs.
-    legend_in = 0.3 + 0.16 * -(-len(runs) // 3) if runs else 0.0
+    ncol = 3
+    legend_in = 0.3 + 0.16 * -(-len(runs) // ncol) if runs else 0.0
     height = 4.2 + legend_in
     fig, (over, win) = plt.subplots(1, 2, figsize=(12, height))
     for i, run in enumerate(runs):
@@ -198,7 +199,7 @@ def plot_value_estimates(rows: list[dict], out: str | Path) -> None:
     for ax in (over, win):
         ax.set_xlabel("env steps")
     if runs:
-        fig.legend(loc="lower center", ncol=3, fontsize=7)
+        fig.legend(loc="lower center", ncol=ncol, fontsize=7)
     fig.tight_layout(rect=(0, legend_in / height, 1, 1))
     fig.savefig(out, dpi=110)
     plt.close(fig)
