@@ -11,6 +11,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.ticker import EngFormatter
 
 from rode.analysis import pca_2d, role_shares, target_type
 
@@ -32,6 +33,12 @@ def _series(rows: list[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
     )
 
 
+def _steps_axis(ax: plt.Axes) -> None:
+    """Env steps as 200k and 1M: plain integers run together once a run passes 100K."""
+    ax.set_xlabel("env steps")
+    ax.xaxis.set_major_formatter(EngFormatter(sep=""))
+
+
 def plot_learning_curves(rows: list[dict], out: str | Path, title: str = "") -> None:
     panels = [
         ("return", ["return_mean", "test_return_mean"]),
@@ -47,7 +54,7 @@ def plot_learning_curves(rows: list[dict], out: str | Path, title: str = "") -> 
             if len(x):
                 ax.plot(x, y, label=key, marker="." if len(x) < 30 else None)
         ax.set_title(name)
-        ax.set_xlabel("env steps")
+        _steps_axis(ax)
         if ax.has_data():
             ax.legend(fontsize=7)
     fig.suptitle(title)
@@ -58,7 +65,7 @@ def plot_learning_curves(rows: list[dict], out: str | Path, title: str = "") -> 
 
 def _draw_role_usage(ax: plt.Axes, x: np.ndarray, shares: np.ndarray) -> None:
     ax.stackplot(x, shares.T, labels=[f"role {j}" for j in range(shares.shape[1])])
-    ax.set_xlabel("env steps")
+    _steps_axis(ax)
     ax.set_ylabel("share of selections")
     ax.legend(fontsize=7, loc="upper left")
 
@@ -120,7 +127,7 @@ def plot_seed_curves(maps: dict[str, dict[str, dict[str, list[float]]]], out: st
             ax.plot(c["steps"], c["median"], label=label, color=colour[label])
             ax.fill_between(c["steps"], c["q25"], c["q75"], color=colour[label], alpha=0.25)
         ax.set_title(map_name)
-        ax.set_xlabel("env steps")
+        _steps_axis(ax)
         ax.set_ylabel("test win rate")
         ax.set_ylim(-0.02, 1.02)
         if ax.has_data():
@@ -197,7 +204,7 @@ def plot_value_estimates(rows: list[dict], out: str | Path) -> None:
     over.set_title("greedy Q_tot minus the discounted return that followed")
     win.set_title("greedy win rate (same episodes)")
     for ax in (over, win):
-        ax.set_xlabel("env steps")
+        _steps_axis(ax)
     if runs:
         fig.legend(loc="lower center", ncol=ncol, fontsize=7)
     fig.tight_layout(rect=(0, legend_in / height, 1, 1))

@@ -4,6 +4,7 @@ and a greedy episode rendered from an (untrained) registry checkpoint."""
 from __future__ import annotations
 
 import json
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -124,6 +125,28 @@ def test_a_label_keeps_its_colour_in_every_panel(
     ]
     plt.close("all")
     assert colours[0]["rode"] == colours[1]["rode"] != colours[0]["qmix"]
+
+
+def test_step_tick_labels_do_not_run_together(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import matplotlib.pyplot as plt
+
+    from rode import plots
+
+    monkeypatch.setattr(plots.plt, "close", lambda fig: None)  # keep the figure to read it
+    steps = [10_000 * i for i in range(70)]  # a run part-way, where plain integers collide
+    curve = {"steps": steps, "median": [0.0] * 70, "q25": [0.0] * 70, "q75": [0.0] * 70}
+    plots.plot_seed_curves({"corridor": {"rode": curve}}, tmp_path / "curves.png")
+    fig = plt.gcf()
+    fig.canvas.draw()
+    (ax,) = fig.axes
+    ticks = [t for t in ax.get_xticklabels() if t.get_text() and t.get_visible()]
+    boxes = sorted((t.get_window_extent() for t in ticks), key=lambda b: b.x0)
+    texts = {t.get_text() for t in ticks}
+    plt.close("all")
+    assert "200k" in texts
+    assert all(left.x1 < right.x0 for left, right in pairwise(boxes))
 
 
 def test_value_estimates_legend_sits_below_the_panels_for_many_runs(
