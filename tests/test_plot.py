@@ -4,8 +4,10 @@ and a greedy episode rendered from an (untrained) registry checkpoint."""
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from itertools import pairwise
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import pytest
@@ -108,55 +110,45 @@ def test_seed_band_aligns_grids_on_the_common_range() -> None:
     assert band["q75"][2] == pytest.approx(0.35)
 
 
-def test_a_label_keeps_its_colour_in_every_panel(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    import matplotlib.pyplot as plt
-
+@pytest.fixture
+def plots(monkeypatch: pytest.MonkeyPatch) -> Iterator[ModuleType]:
+    """rode.plots with its figures kept open after saving, so a test can read them."""
     from rode import plots
 
-    monkeypatch.setattr(plots.plt, "close", lambda fig: None)  # keep the figure to read it
+    close = plots.plt.close  # still patched during this teardown, so keep the real one
+    monkeypatch.setattr(plots.plt, "close", lambda fig: None)
+    yield plots
+    close("all")
+
+
+def test_a_label_keeps_its_colour_in_every_panel(tmp_path: Path, plots: ModuleType) -> None:
     curve = {"steps": [0, 1], "median": [0.0, 1.0], "q25": [0.0, 0.5], "q75": [0.0, 1.0]}
     maps = {"2s3z": {"qmix": curve, "rode": curve}, "3s5z": {"rode": curve}}
     plots.plot_seed_curves(maps, tmp_path / "curves.png")
-    both, rode_only = plt.gcf().axes
+    both, rode_only = plots.plt.gcf().axes
     colours = [
         {ln.get_label(): ln.get_color() for ln in ax.get_lines()} for ax in (both, rode_only)
     ]
-    plt.close("all")
     assert colours[0]["rode"] == colours[1]["rode"] != colours[0]["qmix"]
 
 
-def test_step_tick_labels_do_not_run_together(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    import matplotlib.pyplot as plt
-
-    from rode import plots
-
-    monkeypatch.setattr(plots.plt, "close", lambda fig: None)  # keep the figure to read it
+def test_step_tick_labels_do_not_run_together(tmp_path: Path, plots: ModuleType) -> None:
     steps = [10_000 * i for i in range(70)]  # a run part-way, where plain integers collide
     curve = {"steps": steps, "median": [0.0] * 70, "q25": [0.0] * 70, "q75": [0.0] * 70}
     plots.plot_seed_curves({"corridor": {"rode": curve}}, tmp_path / "curves.png")
-    fig = plt.gcf()
+    fig = plots.plt.gcf()
     fig.canvas.draw()
     (ax,) = fig.axes
     ticks = [t for t in ax.get_xticklabels() if t.get_text() and t.get_visible()]
     boxes = sorted((t.get_window_extent() for t in ticks), key=lambda b: b.x0)
     texts = {t.get_text() for t in ticks}
-    plt.close("all")
     assert "200k" in texts
     assert all(left.x1 < right.x0 for left, right in pairwise(boxes))
 
 
 def test_value_estimates_legend_sits_below_the_panels_for_many_runs(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, plots: ModuleType
 ) -> None:
-    import matplotlib.pyplot as plt
-
-    from rode import plots
-
-    monkeypatch.setattr(plots.plt, "close", lambda fig: None)  # keep the figure to read it
     rows = [
         {"run": f"ablation-rode-full_no_repr-3s5z_vs_3s6z-s{i:02d}", "env_steps": s}
         | {"overestimate": 0.1 * i, "battle_won_mean": 0.5}
@@ -164,12 +156,11 @@ def test_value_estimates_legend_sits_below_the_panels_for_many_runs(
         for s in (500_000, 1_000_000)
     ]
     plots.plot_value_estimates(rows, tmp_path / "values.png")
-    fig = plt.gcf()
+    fig = plots.plt.gcf()
     fig.canvas.draw()
     legend = fig.legends[0].get_window_extent()
     panels = [ax.get_tightbbox() for ax in fig.axes]
     heights_in = [ax.get_position().height * fig.get_figheight() for ax in fig.axes]
-    plt.close("all")
     assert legend.y0 >= 0
     assert legend.y1 <= min(p.y0 for p in panels)
     assert min(heights_in) >= 2.5  # the panels keep their height however long the legend
