@@ -133,6 +133,11 @@ class ReplayLearner:
     def _train_loop(self) -> None:
         try:
             while not self._stop.is_set():
+                # the limiter counts an insert just before its episode reaches the buffer, so
+                # the first batch waits for the buffer itself (it never shrinks after that)
+                if len(self.buffer) < self.config.batch_size:
+                    self._stop.wait(0.05)
+                    continue
                 if not self.limiter.await_sample(timeout=0.2):
                     continue
                 self._update_once()
