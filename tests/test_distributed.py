@@ -10,15 +10,15 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
-from rode.actor import Actor, run_episodes
 from rode.checkpoint import Checkpoint
 from rode.config import build_config
-from rode.envs.registry import make_env, map_preset
-from rode.networks import RodeNetworks
+from rode.envs.registry import map_preset
+from rode.episode_buffer import Episode
 from services.distributed.driver import DistributedOptions, DistributedTrainer
 from services.distributed.replay_learner import ReplayLearner
 
@@ -64,26 +64,24 @@ def test_two_actor_run_streams_episodes_from_both(ray_session: None, tmp_path: P
         assert last_version > first_version  # actors picked up newer weights as they went
 
 
-def test_first_batch_waits_for_episodes_the_buffer_holds(ray_session: None) -> None:
-    """An insert the limiter has counted but the buffer does not hold yet (the window between
+def test_first_batch_waits_for_episodes_the_buffer_holds(
+    ray_session: None, random_episodes: Callable[..., list[Episode]]
+) -> None:
+    """An insert the limiter has granted but the buffer does not hold yet (between
     ``await_insert`` and ``buffer.add``) must not be sampled: CI once crashed there."""
-    config = _config(1000, batch_size=4)
-    env = make_env(MAP, 1, seed=0)
-    try:
-        actor = Actor(env, RodeNetworks(env.spec, config), config.role_interval, seed=0)
-        episodes = run_episodes(actor, config.batch_size, epsilon=1.0)
-    finally:
-        env.close()
-    learner = ReplayLearner(config.to_dict(), None, "test-first-batch")
+    learner = ReplayLearner(_config(1000, batch_size=4).to_dict(), None, "test-first-batch")
+    episodes = random_episodes(MAP, learner.config.batch_size, envs=1)
     for _ in episodes:
         assert learner.limiter.await_insert(timeout=1)
     for ep in episodes[:-1]:
         learner.buffer.add(ep)
+        learner.limiter.commit_insert()
     learner.start()
     try:
         time.sleep(0.5)
         assert learner.stats()["learner_steps"] == 0
         learner.buffer.add(episodes[-1])
+        learner.limiter.commit_insert()
         deadline = time.monotonic() + 30
         while learner.stats()["learner_steps"] == 0 and time.monotonic() < deadline:
             time.sleep(0.05)

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 import torch
 
-from rode.actor import Actor, run_episodes
-from rode.config import build_config
-from rode.envs.registry import make_env, map_preset
 from rode.episode_buffer import Episode, EpisodeBuffer, collate
-from rode.networks import RodeNetworks
 
 
 def _synthetic(t: int, n: int, obs: int, a: int, seed: int) -> Episode:
@@ -36,16 +34,6 @@ def _synthetic(t: int, n: int, obs: int, a: int, seed: int) -> Episode:
     )
 
 
-def _random_episodes(map_name: str, count: int) -> list[Episode]:
-    config = build_config(map_name, map_preset(map_name))
-    env = make_env(map_name, 4, seed=0)
-    try:
-        actor = Actor(env, RodeNetworks(env.spec, config), config.role_interval, seed=0)
-        return run_episodes(actor, count, epsilon=1.0)
-    finally:
-        env.close()
-
-
 def _assert_batches(a, b, atol: float) -> None:
     for name, x in vars(a).items():
         y = getattr(b, name)
@@ -54,11 +42,13 @@ def _assert_batches(a, b, atol: float) -> None:
 
 
 @pytest.mark.parametrize("source", ["synthetic", "3m"])
-def test_packed_collates_like_compacted_and_original(source: str) -> None:
+def test_packed_collates_like_compacted_and_original(
+    source: str, random_episodes: Callable[..., list[Episode]]
+) -> None:
     if source == "synthetic":
         episodes = [_synthetic(t, 4, 13, 11, seed) for seed, t in enumerate([5, 9, 12])]
     else:  # real skirmish episodes: dead agents see zeros, so their rows are not stored
-        episodes = _random_episodes(source, 6)
+        episodes = random_episodes(source, 6)
         assert not all(e.alive.all() for e in episodes)
     packed = [e.packed() for e in episodes]
     for p, e in zip(packed, episodes, strict=True):

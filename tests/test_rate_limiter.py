@@ -10,32 +10,56 @@ import pytest
 from services.distributed.rate_limiter import RateLimiter
 
 
+def _insert(lim: RateLimiter, timeout: float | None = 0) -> bool:
+    """One insert as the replay learner does it: reserve, store, commit."""
+    if not lim.await_insert(timeout=timeout):
+        return False
+    lim.commit_insert()
+    return True
+
+
 def test_no_sampling_before_min_size_and_inserts_free_until_then() -> None:
     lim = RateLimiter(samples_per_insert=32, batch_size=32, min_size=4)
     for _ in range(4):
         assert not lim.await_sample(timeout=0)
-        assert lim.await_insert(timeout=0)
+        assert _insert(lim)
     assert lim.await_sample(timeout=0)
 
 
 def test_insert_blocks_when_learner_is_behind_and_sample_when_actors_are() -> None:
     lim = RateLimiter(samples_per_insert=32, batch_size=32, min_size=1)
-    assert lim.await_insert(timeout=0)
+    assert _insert(lim)
     inserted = 0
-    while lim.await_insert(timeout=0):
+    while _insert(lim):
         inserted += 1
     assert inserted >= 1  # within the error buffer
-    assert not lim.await_insert(timeout=0.05)  # learner too far behind: insert waits
+    assert not _insert(lim, timeout=0.05)  # learner too far behind: insert waits
     while lim.await_sample(timeout=0):
         pass
     assert not lim.await_sample(timeout=0.05)  # actors too far behind: sample waits
-    assert lim.await_insert(timeout=0)
+    assert _insert(lim)
+
+
+def test_reserved_inserts_are_not_sampled_until_committed() -> None:
+    """A sampler must not count an episode the buffer does not hold yet (CI once crashed
+    sampling 32 episodes from a buffer of 31); the reservation still counts against inserters."""
+    lim = RateLimiter(samples_per_insert=32, batch_size=32, min_size=4)
+    for _ in range(4):
+        assert lim.await_insert(timeout=0)
+    assert not lim.await_sample(timeout=0.05)
+    for _ in range(3):
+        lim.commit_insert()
+    assert not lim.await_sample(timeout=0)
+    lim.commit_insert()
+    assert lim.await_sample(timeout=0)
+    granted = sum(lim.await_insert(timeout=0) for _ in range(1000))
+    assert 0 < granted < 1000  # uncommitted reservations already hold inserters back
 
 
 def test_unlimited_never_blocks() -> None:
     lim = RateLimiter(samples_per_insert=0, batch_size=32, min_size=1)
     for _ in range(100):
-        assert lim.await_insert(timeout=0)
+        assert _insert(lim)
     for _ in range(100):
         assert lim.await_sample(timeout=0)
 
@@ -48,7 +72,7 @@ def test_ratio_held_with_a_fast_inserter_and_a_fast_sampler(spi: float) -> None:
 
     def inserter() -> None:
         while not stop.is_set():
-            lim.await_insert(timeout=0.01)
+            _insert(lim, timeout=0.01)
 
     def sampler() -> None:
         while not stop.is_set():

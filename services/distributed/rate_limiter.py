@@ -5,6 +5,10 @@ is kept in [-error_buffer, +error_buffer] by blocking whichever side would leave
 insert waits while the learner is too far behind, a sample waits while actors are too far
 behind. The first ``min_size`` episodes (needed before any batch can be drawn) are not owed
 samples, as in Reverb. The learned policy then depends on rho, not on how many actors run.
+
+An insert is two steps: ``await_insert`` reserves a slot (so concurrent inserters cannot overshoot
+the band) and ``commit_insert`` makes it visible to samplers once the episode is in the buffer, so
+a sampler never counts an episode the buffer does not hold yet.
 """
 
 from __future__ import annotations
@@ -17,7 +21,8 @@ class RateLimiter:
         """``samples_per_insert <= 0`` means unlimited: nobody ever waits on the ratio."""
         self.rho, self.batch_size, self.min_size = samples_per_insert, batch_size, min_size
         self.error_buffer = 2.0 * max(samples_per_insert, batch_size)
-        self.inserts = 0
+        self.inserts = 0  # committed: their episodes are in the buffer
+        self.reserved = 0  # granted by await_insert, not committed yet
         self.samples = 0
         self._cond = threading.Condition()
         self._closed = False
@@ -26,31 +31,41 @@ class RateLimiter:
     def unlimited(self) -> bool:
         return self.rho <= 0
 
-    def _diff(self) -> float:
-        return (self.inserts - self.min_size) * self.rho - self.samples
+    def _diff(self, inserts: int) -> float:
+        return (inserts - self.min_size) * self.rho - self.samples
 
     def _can_insert(self) -> bool:
+        claimed = self.inserts + self.reserved
         return (
             self.unlimited
-            or self.inserts < self.min_size
-            or self._diff() + self.rho <= self.error_buffer
+            or claimed < self.min_size
+            or self._diff(claimed) + self.rho <= self.error_buffer
         )
 
     def _can_sample(self) -> bool:
         if self.inserts < self.min_size:
             return False
-        return self.unlimited or self._diff() - self.batch_size >= -self.error_buffer
+        return self.unlimited or self._diff(self.inserts) - self.batch_size >= -self.error_buffer
 
     def await_insert(self, timeout: float | None = None) -> bool:
-        """Block until one episode may be inserted; records it. False on timeout or close."""
+        """Block until one episode may be inserted; reserves its slot. False on timeout or close.
+
+        Every True must be followed by ``commit_insert`` once the episode is stored.
+        """
         with self._cond:
             if not self._cond.wait_for(lambda: self._closed or self._can_insert(), timeout):
                 return False
             if self._closed:
                 return False
+            self.reserved += 1
+            return True
+
+    def commit_insert(self) -> None:
+        """The reserved episode is in the buffer: samplers may count it now."""
+        with self._cond:
+            self.reserved -= 1
             self.inserts += 1
             self._cond.notify_all()
-            return True
 
     def await_sample(self, timeout: float | None = None) -> bool:
         """Block until one batch may be sampled; records it. False on timeout or close."""

@@ -100,6 +100,7 @@ class ReplayLearner:
                     self._role_counts += role_counts(
                         [ep], len(self._role_counts), cfg.role_interval
                     )
+            self.limiter.commit_insert()
             metrics.policy_lag().observe(lag, tags=self.tags)
             inserted += 1
         if inserted:  # duplicates and episodes refused at shutdown are not counted
@@ -133,11 +134,6 @@ class ReplayLearner:
     def _train_loop(self) -> None:
         try:
             while not self._stop.is_set():
-                # the limiter counts an insert just before its episode reaches the buffer, so
-                # the first batch waits for the buffer itself (it never shrinks after that)
-                if len(self.buffer) < self.config.batch_size:
-                    self._stop.wait(0.05)
-                    continue
                 if not self.limiter.await_sample(timeout=0.2):
                     continue
                 self._update_once()
