@@ -67,26 +67,37 @@ def test_two_actor_run_streams_episodes_from_both(ray_session: None, tmp_path: P
 def test_first_batch_waits_for_episodes_the_buffer_holds(
     ray_session: None, random_episodes: Callable[..., list[Episode]]
 ) -> None:
-    """An insert the limiter has granted but the buffer does not hold yet (between
-    ``await_insert`` and ``buffer.add``) must not be sampled: CI once crashed there."""
+    """An insert the limiter has granted but the buffer does not hold yet must not be sampled:
+    CI once crashed there. ``insert`` is held just after the last episode's grant."""
     learner = ReplayLearner(_config(1000, batch_size=4).to_dict(), None, "test-first-batch")
     episodes = random_episodes(MAP, learner.config.batch_size, envs=1)
-    for _ in episodes:
-        assert learner.limiter.await_insert(timeout=1)
-    for ep in episodes[:-1]:
-        learner.buffer.add(ep)
-        learner.limiter.commit_insert()
+    grant, grants = learner.limiter.await_insert, []
+    held, release = threading.Event(), threading.Event()
+
+    def held_grant(timeout: float | None = None) -> bool:
+        granted = grant(timeout)
+        grants.append(granted)
+        if len(grants) == len(episodes):
+            held.set()
+            release.wait(30)
+        return granted
+
+    learner.limiter.await_insert = held_grant
+    inserter = threading.Thread(target=learner.insert, args=(episodes,))
     learner.start()
+    inserter.start()
     try:
+        assert held.wait(30)
         time.sleep(0.5)
         assert learner.stats()["learner_steps"] == 0
-        learner.buffer.add(episodes[-1])
-        learner.limiter.commit_insert()
+        release.set()
+        inserter.join(30)
         deadline = time.monotonic() + 30
         while learner.stats()["learner_steps"] == 0 and time.monotonic() < deadline:
             time.sleep(0.05)
         assert learner.stats()["learner_steps"] > 0
     finally:
+        release.set()
         learner.stop()
 
 
