@@ -31,6 +31,12 @@ Experiments (issue 7; paper sections 4.1-4.3 and appendix D):
   interval    role interval c in {3, 5, 7} on 3s_vs_5z
   transfer    RODE on corridor with fixed-size observations, for zero-shot corridor_2x/3x
   outliers    RODE with outlier_rule=grow_k against the paper's rule, 5m_vs_6m and 3s5z_vs_3s6z
+  authors     (issue 51) RODE with the released code's cluster rule and epsilon reset on four
+              maps, 3 seeds, beside QMIX; on corridor also each choice alone (one seed)
+  authors_transfer  the transfer run again with those choices, for zero-shot corridor_2x/3x
+
+The grids of issue 7 ran before skirmish maps defaulted to the released code's choices: their
+RODE runs used the paper's rule without the reset (each run.json holds its config).
 """
 
 from __future__ import annotations
@@ -102,6 +108,14 @@ TD_LAMBDA_SETS = ("td_lambda=0.3",)
 EVAL_EPISODES = 32  # greedy episodes of a transfer or values evaluation
 # Every queued run checkpoints often enough that a killed process loses little.
 COMMON_SETS = ("checkpoint_interval=50000",)
+# Issue 51: the released code's choices (cluster rule, epsilon reset at t_e), written out so a
+# later change of default does not change what these runs mean; each alone on corridor.
+AUTHORS_MAPS = ("corridor", "3s5z_vs_3s6z", "MMM2", "5m_vs_6m")
+AUTHORS_SETS = ("outlier_rule=authors", "epsilon_reset_at_fit=true")
+ONE_CHOICE = {
+    "noreset": ("outlier_rule=authors", "epsilon_reset_at_fit=false"),
+    "paperrule": ("outlier_rule=paper", "epsilon_reset_at_fit=true"),
+}
 
 
 @dataclass(frozen=True)
@@ -116,12 +130,15 @@ class Run:
     ablation: str = "none"
     sets: tuple[str, ...] = ()
     keep_checkpoint: bool = False  # keep resume/ once done too (the transfer run is evaluated)
+    tag: str = ""  # tells apart variants whose sets the name does not show
 
     @property
     def name(self) -> str:
         parts = [self.exp, self.algo]
         if self.ablation != "none":
             parts.append(self.ablation)
+        if self.tag:
+            parts.append(self.tag)
         parts += [s.replace("role_interval=", "c") for s in self.sets if "role_interval" in s]
         return "-".join([*parts, self.map.replace("/", "-"), f"s{self.seed}"])
 
@@ -182,6 +199,33 @@ EXPERIMENTS: dict[str, list[Run]] = {
     ],
     "transfer": [
         Run("transfer", "corridor", "rode", 0, 2_000_000, sets=TRANSFER_SETS, keep_checkpoint=True)
+    ],
+    # Seed-major with corridor first: the map the choices are about, and the one-choice cells
+    # (seed 0 only) that say which of the two matters there. MMM2 has no QMIX run yet.
+    "authors": [
+        run
+        for s in SEEDS
+        for m in AUTHORS_MAPS
+        for run in (
+            Run("authors", m, "rode", s, 1_000_000, sets=AUTHORS_SETS),
+            *(
+                Run("authors", m, "rode", s, 1_000_000, sets=sets, tag=tag)
+                for tag, sets in ONE_CHOICE.items()
+                if m == "corridor" and s == 0
+            ),
+            Run("authors" if m == "MMM2" else "benchmark", m, "qmix", s, 1_000_000),
+        )
+    ],
+    "authors_transfer": [
+        Run(
+            "authors_transfer",
+            "corridor",
+            "rode",
+            0,
+            2_000_000,
+            sets=(*TRANSFER_SETS, *AUTHORS_SETS),
+            keep_checkpoint=True,
+        )
     ],
 }
 
@@ -432,7 +476,7 @@ def cmd_report(args: argparse.Namespace) -> None:
         table = [_summary(queue, r) for r in runs]
         dirs = [str(queue.run_dir(r)) for r in _plotted(runs, table)]
         subprocess.run([RODE, "plot", *dirs, "--out", str(out)], check=True, cwd=ROOT)
-        if exp == "transfer":
+        if exp in ("transfer", "authors_transfer"):
             for row, r in zip(table, runs, strict=True):
                 row["zero_shot"] = _transfer(queue, r)
         (out / "runs.json").write_text(json.dumps(table, indent=1) + "\n")

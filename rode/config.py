@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, fields
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -18,9 +19,27 @@ import yaml
 ALGOS = ("rode", "qmix", "vdn")
 ABLATIONS = ("none", "full_spaces", "random_spaces", "no_repr", "full_no_repr", "fc_selector")
 ROLE_RETURNS = ("paper", "smdp")
-# "paper": k-means with k clusters, singletons join every other cluster. "grow_k": singletons
-# do not count toward k (see rode/role_action_spaces.py).
-OUTLIER_RULES = ("paper", "grow_k")
+
+
+class OutlierRule(StrEnum):
+    """What becomes of the k-means clusters (rode/role_action_spaces.py says each in full)."""
+
+    AUTHORS = "authors"  # the released code: big clusters can also move, small ones dropped
+    PAPER = "paper"  # the paper's text: singletons join every other cluster
+    GROW_K = "grow_k"  # the paper's, with singletons not counting toward k
+
+
+OUTLIER_RULES = tuple(OutlierRule)
+# The roles allocated with ``n_roles: 0``: the most the silhouette search may pick.
+AUTO_MAX_ROLES = 8
+# The released code's choices where the paper's text is silent or says otherwise (DESIGN.md,
+# ../shared/reference/authors-code-facts.md). Skirmish maps start from them (their preset);
+# ``--set outlier_rule=paper --set epsilon_reset_at_fit=false`` is the paper's text.
+AUTHORS_PRESET: dict[str, Any] = {
+    "outlier_rule": OutlierRule.AUTHORS.value,
+    "epsilon_reset_at_fit": True,
+    "epsilon_reanneal_steps": 70_000,
+}
 CHOICES = {
     "algo": ALGOS,
     "ablation": ABLATIONS,
@@ -58,7 +77,7 @@ class Config:
 
     # RODE (paper section 2). n_roles = 0 picks k by silhouette.
     n_roles: int = 3
-    outlier_rule: str = "paper"
+    outlier_rule: str = OutlierRule.PAPER.value
     role_interval: int = 5
     role_return: str = "paper"
     clustering_start_steps: int = 50_000
@@ -89,6 +108,10 @@ class Config:
     epsilon_start: float = 1.0
     epsilon_finish: float = 0.05
     epsilon_anneal_steps: int = 50_000
+    # The released code sets epsilon back to epsilon_start when the roles are first fitted
+    # (t_e) and anneals it again, so the new roles and their selector values start exploring.
+    epsilon_reset_at_fit: bool = False
+    epsilon_reanneal_steps: int = 70_000
 
     # Evaluation, logging, checkpoints.
     eval_interval: int = 10_000
@@ -101,14 +124,22 @@ class Config:
         return self.algo == "rode"
 
     def epsilon_at(self, env_steps: int) -> float:
-        """Linear anneal from epsilon_start to epsilon_finish, then constant (paper app. A)."""
-        frac = min(1.0, env_steps / max(1, self.epsilon_anneal_steps))
+        """Linear anneal from epsilon_start to epsilon_finish, then constant (paper app. A);
+        with ``epsilon_reset_at_fit`` the same again from t_e over the re-anneal length."""
+        start, length = 0, self.epsilon_anneal_steps
+        if (
+            self.epsilon_reset_at_fit
+            and self.uses_roles
+            and env_steps >= self.clustering_start_steps
+        ):
+            start, length = self.clustering_start_steps, self.epsilon_reanneal_steps
+        frac = min(1.0, (env_steps - start) / max(1, length))
         return self.epsilon_start + frac * (self.epsilon_finish - self.epsilon_start)
 
     @property
     def max_roles(self) -> int:
         """Role heads allocated up front; with ``n_roles: 0`` the silhouette search's k_max."""
-        return self.n_roles or 8
+        return self.n_roles or AUTO_MAX_ROLES
 
     def env_options(self) -> dict[str, int]:
         """Options for ``make_env`` that shape the observation; {} for SMAC's default layout."""
@@ -118,7 +149,14 @@ class Config:
         for key, choices in CHOICES.items():
             if getattr(self, key) not in choices:
                 raise ConfigError(f"{key}={getattr(self, key)!r}: must be one of {choices}")
-        positive = ("steps", "num_envs", "role_interval", "batch_size", "buffer_size")
+        positive = (
+            "steps",
+            "num_envs",
+            "role_interval",
+            "batch_size",
+            "buffer_size",
+            "epsilon_reanneal_steps",
+        )
         for key in positive:
             if getattr(self, key) <= 0:
                 raise ConfigError(f"{key}={getattr(self, key)}: must be positive")

@@ -23,7 +23,7 @@ import torch.nn.functional as F
 
 from rode.action_encoder import ActionEncoder
 from rode.checkpoint import Checkpoint, optimizer_from_blobs, optimizer_to_blobs
-from rode.config import Config
+from rode.config import Config, ConfigError, OutlierRule
 from rode.envs.base import EnvSpec
 from rode.episode_buffer import Batch
 from rode.networks import RodeNetworks, one_hot_last_actions
@@ -195,6 +195,15 @@ class Learner:
         device: str = "cpu",
     ) -> None:
         self.spec, self.config, self.device = spec, config, torch.device(device)
+        if (
+            config.uses_roles
+            and config.outlier_rule == OutlierRule.AUTHORS
+            and not spec.action_kinds
+        ):
+            raise ConfigError(
+                f"outlier_rule='authors': {spec.name} does not say which actions are no-op, stop,"
+                " move or target; use outlier_rule=paper or grow_k"
+            )
         self.clusterer = clusterer or LocalClusterer()
         self.networks = RodeNetworks(spec, config).to(self.device)
         self.target = copy.deepcopy(self.networks).requires_grad_(False)
@@ -256,17 +265,18 @@ class Learner:
         else:
             z = self.networks.action_repr.cpu().numpy()
             previous = self.role_action_spaces or None
+            request = FitRequest(
+                z, cfg.n_roles, cfg.seed, previous, cfg.outlier_rule, self.spec.action_kinds
+            )
             try:
-                fit = self.clusterer.fit(
-                    FitRequest(z, cfg.n_roles, cfg.seed, previous, cfg.outlier_rule)
-                )
+                fit = self.clusterer.fit(request)
             except ClusteringUnavailable:
                 self.clustering_failures += 1
                 self.next_fit_step = env_steps + retry
                 return False
             spaces = fit.roles
             if cfg.ablation == "random_spaces":
-                sizes = [len(s) for s in spaces]
+                sizes = [len(s) for s in spaces if s]
                 spaces = random_role_action_spaces(sizes, self.spec.n_actions, cfg.seed)
         self._set_role_masks(spaces)
         self.role_space_version += 1
@@ -332,7 +342,7 @@ class Learner:
         q = net.action_values(h.policy.index_select(0, p.now), steps(b.roles))  # [N, n, A]
         q_taken = q.gather(-1, steps(b.actions).unsqueeze(-1)).squeeze(-1)
         with torch.no_grad():
-            roles_next = steps(b.roles, 1)
+            roles_next = steps(self._bootstrap_roles(b, p, h), 1)
             allowed = net.allowed_actions(steps(b.avail, 1), roles_next)
             q_online = net.action_values(h.policy.index_select(0, p.now + 1), roles_next)
             best = q_online.masked_fill(~allowed, float("-inf")).argmax(-1, keepdim=True)
@@ -349,8 +359,33 @@ class Learner:
         filled = steps(b.filled)
         return masked_mean((q_tot - y).pow(2), filled), masked_mean(q_taken.mean(-1), filled)
 
+    @torch.no_grad()
+    def _bootstrap_roles(self, b: Batch, p: Packing, h: Hidden) -> torch.Tensor:
+        """The batch's roles [B, T+1, n], at each episode's last step the one the agents would
+        hold there: a truncated episode that ends on a role boundary has no stored role for its
+        final observation (the actor stops before choosing), so the greedy role selector picks
+        it, as it would have; elsewhere the last step keeps the role it was in."""
+        if not self.config.uses_roles:
+            return b.roles
+        last = b.lengths[:, None]  # [B, 1]
+        q = self.networks.role_values(p.at(h.role, last))  # [B, 1, n, K]
+        allowed = self.networks.allowed_roles(gather_time(b.avail, last))
+        greedy = q.masked_fill(~allowed, float("-inf")).argmax(-1)  # [B, 1, n]
+        boundary = (last % self.config.role_interval == 0).unsqueeze(-1)
+        roles = b.roles.clone()
+        roles.scatter_(
+            1,
+            last.unsqueeze(-1).expand(-1, -1, roles.shape[-1]),
+            greedy.where(boundary, gather_time(b.roles, last)),
+        )
+        return roles
+
     def _role_td(self, b: Batch, p: Packing, h: Hidden, h_tgt: Hidden) -> torch.Tensor:
-        """Eq. 4 on blocks of c steps, starting at t = 0, c, 2c, ...; double Q over roles."""
+        """Eq. 4 on blocks of c steps, starting at t = 0, c, 2c, ...; double Q over roles.
+
+        A dead agent's role is no choice at all (it can only no-op), so its Q^beta enters
+        neither mixer: it is 0 in Q^beta_tot and in the target.
+        """
         net, tgt, cfg = self.networks, self.target, self.config
         c, t = cfg.role_interval, b.max_t
         starts = torch.arange(0, t, c, device=b.reward.device)
@@ -363,12 +398,14 @@ class Learner:
         # Episodes from before a (re)fit may hold roles that no longer exist: leave them out.
         stale = ~net.role_valid[roles]
         valid = valid * (~stale.any(-1)).float()
-        q_taken = q_start.gather(-1, roles.unsqueeze(-1)).squeeze(-1).masked_fill(stale, 0.0)
+        dead = ~b.alive[:, starts]
+        q_taken = q_start.gather(-1, roles.unsqueeze(-1)).squeeze(-1).masked_fill(stale | dead, 0.0)
         with torch.no_grad():
             allowed = net.allowed_roles(gather_time(b.avail, next_idx))
             q_online = net.role_values(p.at(h.role, next_idx))
             best = q_online.masked_fill(~allowed, float("-inf")).argmax(-1, keepdim=True)
             q_next = tgt.role_values(p.at(h_tgt.role, next_idx)).gather(-1, best).squeeze(-1)
+            q_next = q_next.masked_fill(~gather_time(b.alive, next_idx), 0.0)
             v_next = tgt.role_mixer(q_next, gather_time(b.state, next_idx))
             reward = b.reward * b.filled
             if cfg.role_return == "smdp":

@@ -1,18 +1,35 @@
 """Role action spaces: k-means on action representations (paper section 2.1).
 
 Actions with similar effects get similar representations z_a, so clustering {z_a} factors the
-action space. A cluster of a single action is an outlier and joins every other cluster, so no
-role is left with one action. Unlike the authors' code nothing here knows SMAC's action indices.
+action space. What becomes of the clusters is ``Config.outlier_rule``:
 
-Every move direction has an effect of its own, so plain k-means with the paper's k = 3 or 5
-can spend all but one cluster on single moves, and the outlier rule then leaves one role with
-every action (measured on MMM2 and 5m_vs_6m). ``outlier_rule="grow_k"`` (not the default)
-keeps outliers from using up the role budget: k-means reruns with k+1, k+2, ... clusters until
-k of them hold more than one action; the smallest such count wins, or the one with the most.
+- ``authors`` (the default): the post-processing of the authors' released code, which made the
+  paper's figures. Count each cluster's members other than no-op and stop: a cluster of 2 is a
+  role as it is; a cluster of 3 or more is a role with stop and every move added (so a big
+  attack role can still walk to its targets); a cluster of at most 1 is dropped.
+- ``paper``: the paper's text. A cluster of a single action is an outlier and joins every other
+  cluster; on corridor this gave {stop, attack x24}, {move_s, move_w}, {move_n, move_e}, so a
+  zealot in the attack role could not walk and one in a move role could not attack.
+- ``grow_k``: the paper's rule, but outliers do not use up the role budget: k-means reruns with
+  k+1, k+2, ... clusters until k of them hold more than one action.
+
+Where the env names its action kinds (``EnvSpec.action_kinds``), no-op is left out of k-means
+and joins every role. Only dead agents can take it, so the forward model never sees its effect
+(its loss is masked on dead agents) and its z_a is wherever the encoder's initialisation put
+it: it must not decide a cluster, and every role must hold it so a dead agent has an action
+whatever role it holds. The ``authors`` rule needs the kinds; nothing here hard-codes SMAC's
+action indices.
+
+What the released code does and this does not copy: it drops the actions of dropped clusters
+from every role (an action in a cluster of its own is then never taken greedily), and when
+fewer than 3 roles survive it appends copies of the first two (or fails with none). Here
+actions that no kept role holds join every role, as the paper's outliers do, and when no
+cluster survives there is one role with every action.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -21,15 +38,17 @@ from scipy.optimize import linear_sum_assignment
 from sklearn.cluster import KMeans
 from sklearn.metrics import silhouette_score
 
-from rode.config import OUTLIER_RULES
+from rode.config import AUTO_MAX_ROLES, OUTLIER_RULES, OutlierRule
+from rode.envs.base import ActionKind
 
 
 @dataclass(frozen=True)
 class RoleFit:
-    """The result of one clustering: ``roles[j]`` is the sorted action list of role j."""
+    """The result of one clustering: ``roles[j]`` is the sorted action list of role head j
+    (empty: the head has no role now and is masked)."""
 
     roles: list[list[int]]
-    labels: np.ndarray  # [n_actions] cluster id of each action, after matching
+    labels: np.ndarray  # [n_actions] the head each action's own cluster became, or an id after
     silhouette: float
     inertia: float
 
@@ -46,7 +65,7 @@ def _silhouette(z: np.ndarray, labels: np.ndarray) -> float:
     return float(silhouette_score(z, labels))
 
 
-def _choose_k(z: np.ndarray, seed: int, k_max: int = 8) -> int:
+def _choose_k(z: np.ndarray, seed: int, k_max: int = AUTO_MAX_ROLES) -> int:
     """``k: auto``: the k in 2..k_max with the best silhouette score."""
     best_k, best_score = 2, -np.inf
     for k in range(2, min(k_max, len(z) - 1) + 1):
@@ -75,31 +94,58 @@ def _kmeans_roles(z: np.ndarray, k: int, seed: int) -> tuple[np.ndarray, float]:
     return best[1], best[2]
 
 
-def spaces_from_labels(labels: np.ndarray) -> list[list[int]]:
-    """Clusters to role action spaces with the paper's outlier rule."""
-    clusters = [np.flatnonzero(labels == c).tolist() for c in np.unique(labels)]
+def paper_roles(clusters: list[list[int]]) -> dict[int, list[int]]:
+    """The paper's rule: cluster id -> role; singletons join every other cluster."""
     outliers = [a for c in clusters if len(c) == 1 for a in c]
-    roles = [c for c in clusters if len(c) > 1]
-    if not roles:  # every action its own cluster: nothing to restrict
-        return [sorted(outliers)]
-    return [sorted(set(c) | set(outliers)) for c in roles]
+    return {i: sorted(set(c) | set(outliers)) for i, c in enumerate(clusters) if len(c) > 1}
 
 
-def match_to_previous(roles: list[list[int]], previous: list[list[int]]) -> list[int]:
-    """The order of ``roles`` that puts at slot j the role overlapping most with ``previous[j]``.
+def authors_roles(clusters: list[list[int]], kinds: Sequence[ActionKind]) -> dict[int, list[int]]:
+    """The released code's rule by action kind: cluster id -> role (see the module docstring)."""
+    walk = {a for a, kind in enumerate(kinds) if kind in (ActionKind.STOP, ActionKind.MOVE)}
+    roles = {}
+    for i, c in enumerate(clusters):
+        members = [a for a in c if kinds[a] not in (ActionKind.NOOP, ActionKind.STOP)]
+        if len(members) == 2:
+            roles[i] = sorted(c)
+        elif len(members) >= 3:
+            roles[i] = sorted(set(c) | walk)
+    return roles
 
-    Hungarian assignment on Jaccard overlap keeps role policy j attached to a similar action
-    set across refits; roles beyond the previous count keep their relative order at the end.
+
+def place_on_heads(
+    roles: list[list[int]], previous: list[list[int]], heads: int
+) -> list[int | None]:
+    """Which role each head gets: ``slots[j]`` indexes ``roles``, None leaves head j masked.
+
+    A head keeps its meaning across refits: Hungarian assignment on the Jaccard overlap of
+    action sets puts on head j the new role most like the one it was trained for. Overlap of
+    action sets, not distance between centroids: with refits the encoder keeps training, so
+    two fits' centroids live in different embeddings, while "the attack role" stays the same
+    set of actions. A head whose role found no match is masked, not handed a different role;
+    roles left over take fresh heads (beyond ``previous``), and only once those run out the
+    masked ones.
     """
-    if not previous:
-        return list(range(len(roles)))
-    overlap = np.array(
-        [[len(set(r) & set(p)) / len(set(r) | set(p)) for p in previous] for r in roles]
-    )
-    rows, cols = linear_sum_assignment(-overlap)
-    slot = dict(zip(rows.tolist(), cols.tolist(), strict=True))
-    matched = sorted(slot, key=slot.__getitem__)
-    return matched + [i for i in range(len(roles)) if i not in slot]
+    used = [j for j, p in enumerate(previous) if p]
+    slots: list[int | None] = [None] * max(heads, len(previous))
+    if used and roles:
+        overlap = np.array(
+            [
+                [len(set(r) & set(previous[j])) / len(set(r) | set(previous[j])) for j in used]
+                for r in roles
+            ]
+        )
+        for i, col in zip(*linear_sum_assignment(-overlap), strict=True):
+            slots[used[col]] = int(i)
+    left = [i for i in range(len(roles)) if i not in slots]
+    free = [j for j in range(len(previous), len(slots))] + [
+        j for j in range(len(previous)) if slots[j] is None
+    ]
+    for i, j in zip(left, free, strict=False):
+        slots[j] = i
+    while slots and slots[-1] is None and len(slots) > len(previous):
+        slots.pop()
+    return slots
 
 
 def fit_role_action_spaces(
@@ -107,38 +153,62 @@ def fit_role_action_spaces(
     k: int,
     seed: int,
     previous: list[list[int]] | None = None,
-    outlier_rule: str = "paper",
+    outlier_rule: str = OutlierRule.PAPER,
+    action_kinds: Sequence[ActionKind] = (),
 ) -> RoleFit:
-    """Cluster action representations [n_actions, d] into role action spaces.
+    """Cluster action representations [n_actions, d] into role action spaces, one per head.
 
-    ``k == 0`` picks k by silhouette. ``previous`` (the current spaces) fixes the role order.
-    ``outlier_rule`` is ``Config.outlier_rule``.
-    ``labels[a]`` is the role an action's own cluster became; outliers get ids after the roles.
+    ``k == 0`` picks k by silhouette. ``previous`` (the current spaces, per head) fixes which
+    head each role goes to. ``outlier_rule`` is ``Config.outlier_rule``; ``action_kinds`` is
+    ``EnvSpec.action_kinds`` (required by ``authors``).
     """
     z = np.asarray(representations, dtype=np.float64)
-    if z.ndim != 2 or len(z) < 2:
+    n = len(z)
+    if z.ndim != 2 or n < 2:
         raise ValueError(f"action_representations must be [n_actions>=2, d], got {z.shape}")
     if not np.isfinite(z).all():
         raise ValueError("action_representations contain NaN or infinite values")
-    if k > len(z):
-        raise ValueError(f"k={k} is larger than the number of actions ({len(z)})")
     if outlier_rule not in OUTLIER_RULES:
         raise ValueError(f"outlier_rule={outlier_rule!r}: must be one of {OUTLIER_RULES}")
-    k = k or _choose_k(z, seed)
-    if outlier_rule == "grow_k":
-        raw, inertia = _kmeans_roles(z, k, seed)
+    kinds = [ActionKind(kind) for kind in action_kinds]
+    if kinds and len(kinds) != n:
+        raise ValueError(f"action_kinds has {len(kinds)} entries for {n} actions")
+    if outlier_rule == OutlierRule.AUTHORS and not kinds:
+        raise ValueError(
+            "outlier_rule='authors' needs the env's action kinds, and this env has none"
+        )
+    noop = [a for a, kind in enumerate(kinds) if kind == ActionKind.NOOP]
+    clustered = [a for a in range(n) if a not in noop]
+    if k > len(clustered):
+        raise ValueError(f"k={k} is larger than the number of actions clustered ({len(clustered)})")
+    zc = z[clustered]
+    requested_k, k = k, k or _choose_k(zc, seed)
+    if outlier_rule == OutlierRule.GROW_K:
+        raw, inertia = _kmeans_roles(zc, k, seed)
     else:
-        raw, _, inertia = _kmeans(z, k, seed)
-    clusters = int(raw.max()) + 1
-    sizes = np.bincount(raw, minlength=clusters)
-    kept = [c for c in range(clusters) if sizes[c] > 1]
-    roles = spaces_from_labels(raw)
-    order = match_to_previous(roles, previous or [])
-    new_id = {kept[i]: j for j, i in enumerate(order) if i < len(kept)}
-    for c in range(clusters):
-        new_id.setdefault(c, len(new_id))
-    labels = np.array([new_id[c] for c in raw], dtype=np.int64)
-    return RoleFit([roles[i] for i in order], labels, _silhouette(z, raw), inertia)
+        raw, _, inertia = _kmeans(zc, k, seed)
+    clusters = [[clustered[i] for i in np.flatnonzero(raw == c)] for c in range(int(raw.max()) + 1)]
+    by_cluster = (
+        authors_roles(clusters, kinds)
+        if outlier_rule == OutlierRule.AUTHORS
+        else paper_roles(clusters)
+    )
+    roles = list(by_cluster.values()) or [list(range(n))]
+    covered = set().union(*roles)
+    spare = [a for a in range(n) if a not in covered]  # noop, and actions no kept role holds
+    roles = [sorted(set(r) | set(spare)) for r in roles]
+    slots = place_on_heads(roles, previous or [], requested_k or AUTO_MAX_ROLES)
+    head_of_role = {i: j for j, i in enumerate(slots) if i is not None}
+    head_of_cluster = {c: head_of_role[i] for i, c in enumerate(by_cluster)}
+    labels = np.full(n, -1, dtype=np.int64)
+    for c, members in enumerate(clusters):
+        labels[members] = head_of_cluster.get(c, -1)
+    unplaced = sorted({c for c in range(len(clusters)) if c not in head_of_cluster})
+    for extra, c in enumerate(unplaced):
+        labels[clusters[c]] = len(slots) + extra
+    labels[noop] = len(slots) + len(unplaced)
+    spaces = [roles[i] if i is not None else [] for i in slots]
+    return RoleFit(spaces, labels, _silhouette(zc, raw), inertia)
 
 
 def random_role_action_spaces(sizes: list[int], n_actions: int, seed: int) -> list[list[int]]:
@@ -167,11 +237,17 @@ class FitRequest:
     k: int
     seed: int
     previous: list[list[int]] | None = None
-    outlier_rule: str = "paper"
+    outlier_rule: str = OutlierRule.PAPER
+    action_kinds: tuple[ActionKind, ...] = ()
 
     def run(self) -> RoleFit:
         return fit_role_action_spaces(
-            self.representations, self.k, self.seed, self.previous, self.outlier_rule
+            self.representations,
+            self.k,
+            self.seed,
+            self.previous,
+            self.outlier_rule,
+            self.action_kinds,
         )
 
 

@@ -32,7 +32,7 @@ import torch
 
 from rode.checkpoint import Checkpoint
 from rode.config import Config, apply
-from rode.envs.base import EnvSpec
+from rode.envs.base import ActionKind, EnvSpec
 from rode.networks import RodeNetworks, uses_action_repr
 
 # Parts of RodeNetworks that are rebuilt for the new map instead of copied.
@@ -44,9 +44,11 @@ class TransferError(ValueError):
 
 
 def saved_spec(ckpt: Checkpoint) -> EnvSpec:
-    """The env spec a checkpoint was trained on (JSON turns its label tuple into a list)."""
+    """The env spec a checkpoint was trained on (JSON turns its tuples into lists)."""
     saved = dict(ckpt.metadata["spec"])
-    return EnvSpec(**saved | {"action_labels": tuple(saved.get("action_labels", ()))})
+    labels = tuple(saved.get("action_labels", ()))
+    kinds = tuple(ActionKind(k) for k in saved.get("action_kinds", ()))
+    return EnvSpec(**saved | {"action_labels": labels, "action_kinds": kinds})
 
 
 def check_transferable(config: Config, old: EnvSpec, new: EnvSpec) -> None:

@@ -14,6 +14,18 @@ from rode.value_estimates import returns_to_go
 from services.bench_learner import synthetic_batch
 
 
+def _next_role(learner: Learner, b: Batch, h: Hidden, i: int, s: int) -> torch.Tensor:
+    """The role at s + 1: the stored one, but at the end of an episode that ends on a role
+    boundary (no role was chosen there) the greedy selector's pick."""
+    length, net = int(b.lengths[i]), learner.networks
+    if s + 1 < length or length % learner.config.role_interval:
+        return b.roles[i, s + 1]
+    q = net.role_values(h.role[i, length]).masked_fill(
+        ~net.allowed_roles(b.avail[i, length]), float("-inf")
+    )
+    return q.argmax(-1)
+
+
 def _step_by_step(learner: Learner, b: Batch, h: Hidden, h_tgt: Hidden) -> torch.Tensor:
     """Eq. 6 one (episode, t) at a time, looping over each episode's own length."""
     net, tgt, gamma = learner.networks, learner.target, learner.config.gamma
@@ -24,10 +36,11 @@ def _step_by_step(learner: Learner, b: Batch, h: Hidden, h_tgt: Hidden) -> torch
         for s in range(length):
             q = net.action_values(h.policy[i, s], b.roles[i, s])
             q_a = q.gather(-1, b.actions[i, s, :, None]).squeeze(-1)
-            allowed = net.allowed_actions(b.avail[i, s + 1], b.roles[i, s + 1])
-            online = net.action_values(h.policy[i, s + 1], b.roles[i, s + 1])
+            role_next = _next_role(learner, b, h, i, s)
+            allowed = net.allowed_actions(b.avail[i, s + 1], role_next)
+            online = net.action_values(h.policy[i, s + 1], role_next)
             a_next = online.masked_fill(~allowed, float("-inf")).argmax(-1, keepdim=True)
-            q_next = tgt.action_values(h_tgt.policy[i, s + 1], b.roles[i, s + 1])
+            q_next = tgt.action_values(h_tgt.policy[i, s + 1], role_next)
             v_next = tgt.mixer(q_next.gather(-1, a_next).squeeze(-1), b.state[i, s + 1])
             targets.append((b.reward[i, s], 1 - b.terminated[i, s], v_next))
             q_tots.append(net.mixer(q_a, b.state[i, s]))
@@ -54,15 +67,21 @@ def test_action_td_on_filled_steps_equals_the_per_step_loop(
     learner.target.load_state_dict(learner.networks.state_dict())
     for p in learner.target.parameters():
         p.data.add_(0.1 * torch.randn_like(p))  # a target that differs from the online nets
-    b = synthetic_batch(spec, config, batch=4, t=9, seed=1, lengths=[2, 9, 5])
+    # Episode 3 (length 5 = c) times out on a role boundary: its last bootstrap needs a role
+    # that was never stored.
+    b = synthetic_batch(spec, config, batch=4, t=9, seed=1, lengths=[2, 9, 5, 5])
     b.terminated[0, 1] = b.terminated[2, 4] = 1.0  # two episodes end in a terminal state
     b.avail[1, 3, :, [0, 3, 6]] = False  # role 0's actions unavailable at one step
-    h = Hidden(torch.randn(4, 10, spec.n_agents, config.hidden_dim), None)
-    h_tgt = Hidden(torch.randn(4, 10, spec.n_agents, config.hidden_dim), None)
+    b.roles[3, 5] = b.roles[3, 4]  # what the actor records there: the previous role, copied
+
+    def hidden() -> Hidden:
+        return Hidden(*(torch.randn(4, 10, spec.n_agents, config.hidden_dim) for _ in "pr"))
+
+    h, h_tgt = hidden(), hidden()
     p = learner.packing(b)
     with torch.no_grad():
         td, _ = learner._action_td(
-            b, p, Hidden(h.policy[p.keep], None), Hidden(h_tgt.policy[p.keep], None)
+            b, p, Hidden(h.policy[p.keep], h.role[p.keep]), Hidden(h_tgt.policy[p.keep], None)
         )
         expected = _step_by_step(learner, b, h, h_tgt)
     assert abs(td.item() - expected.item()) < 1e-5 * max(1.0, expected.item())

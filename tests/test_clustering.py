@@ -5,18 +5,24 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from rode.envs.base import ActionKind
+from rode.envs.skirmish import get_map
+from rode.envs.skirmish.batched import action_kinds
 from rode.role_action_spaces import (
     fit_role_action_spaces,
-    match_to_previous,
+    paper_roles,
+    place_on_heads,
     random_role_action_spaces,
-    spaces_from_labels,
 )
+
+CORRIDOR_KINDS = action_kinds(get_map("corridor"))  # noop, stop, 4 moves, 24 attacks
+NOOP, STOP, MOVES, ATTACKS = 0, 1, [2, 3, 4, 5], list(range(6, 30))
 
 
 def grouped(groups: list[list[int]], d: int = 6, noise: float = 0.05, seed: int = 0) -> np.ndarray:
     """Representations where every action of a group sits near that group's own centre."""
     rng = np.random.default_rng(seed)
-    n = sum(len(g) for g in groups)
+    n = 1 + max(a for g in groups for a in g)  # an action in no group stays at the origin
     centres = rng.normal(size=(len(groups), d)) * 3
     z = np.zeros((n, d))
     for c, group in enumerate(groups):
@@ -48,9 +54,10 @@ def test_singleton_joins_every_other_cluster() -> None:
 
 
 def test_two_singletons_join_every_remaining_cluster() -> None:
-    labels = np.array([0, 0, 1, 2, 2, 3])
-    assert spaces_from_labels(labels) == [[0, 1, 2, 5], [2, 3, 4, 5]]
-    assert spaces_from_labels(np.arange(4)) == [[0, 1, 2, 3]]  # all outliers: no restriction
+    assert paper_roles([[0, 1], [2], [3, 4], [5]]) == {0: [0, 1, 2, 5], 2: [2, 3, 4, 5]}
+    assert paper_roles([[0], [1], [2]]) == {}  # all outliers: no role restricts anything
+    z = grouped([[0], [1], [2]])
+    assert fit_role_action_spaces(z, 3, seed=0).roles == [[0, 1, 2]]
 
 
 @pytest.mark.parametrize("true_k", [2, 4])
@@ -75,10 +82,86 @@ def test_hungarian_matching_keeps_role_order() -> None:
         assert (fit.labels[role] == j).all()
 
 
-def test_match_to_previous_with_more_roles_than_before() -> None:
-    roles = [[0, 1], [2, 3], [4, 5]]
-    order = match_to_previous(roles, [[4, 5], [0, 1]])
-    assert order == [2, 0, 1]
+def test_more_roles_than_before_take_fresh_heads() -> None:
+    assert place_on_heads([[0, 1], [2, 3], [4, 5]], [[4, 5], [0, 1]], heads=3) == [2, 0, 1]
+
+
+def test_fewer_roles_than_before_leave_their_heads_masked() -> None:
+    # Head 1 was trained for [2, 3]; no new role is like it, so it is masked, and [4, 5, 6]
+    # stays on head 2, the head that learned [4, 5].
+    previous = [[0, 1], [2, 3], [4, 5]]
+    assert place_on_heads([[4, 5, 6], [0, 1, 6]], previous, heads=3) == [1, None, 0]
+    fit = fit_role_action_spaces(grouped([[0, 1, 2], [3, 4, 5]]), 2, 0, [[0, 1, 2], [3], [4, 5]])
+    assert fit.roles == [[0, 1, 2], [], [3, 4, 5]]
+    assert fit.labels.tolist() == [0, 0, 0, 2, 2, 2]
+    # a masked head gets a role again only once every fresh head is taken
+    assert place_on_heads([[0], [1], [2]], [[0], [], [2]], heads=3) == [0, 1, 2]
+    assert place_on_heads([[0], [1], [2]], [[0], [], [2]], heads=4) == [0, None, 2, 1]
+
+
+def noise_z(n: int, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).normal(size=(n, 4))
+
+
+def corridor_like() -> np.ndarray:
+    """z_a of corridor: the attacks together, move_s with move_w, move_n with move_e, stop
+    near the attacks and no-op far from everything (nothing ever trains it)."""
+    z = grouped([[1, *ATTACKS], [3, 5], [2, 4]], seed=4)
+    z[NOOP] = 500.0
+    return z
+
+
+def test_authors_rule_lets_the_attack_role_move() -> None:
+    fit = fit_role_action_spaces(corridor_like(), 3, 0, None, "authors", CORRIDOR_KINDS)
+    assert as_sets(fit.roles) == {
+        frozenset([NOOP, STOP, *MOVES, *ATTACKS]),  # >= 3 members: stop and moves forced in
+        frozenset([NOOP, 3, 5]),  # 2 members: kept as it is, plus no-op
+        frozenset([NOOP, 2, 4]),
+    }
+    paper = fit_role_action_spaces(corridor_like(), 3, 0, None, "paper", CORRIDOR_KINDS)
+    assert as_sets(paper.roles) == {
+        frozenset([NOOP, STOP, *ATTACKS]),  # the paper's rule: the attack role cannot move
+        frozenset([NOOP, 3, 5]),
+        frozenset([NOOP, 2, 4]),
+    }
+
+
+def test_noop_is_left_out_of_kmeans_and_joins_every_role() -> None:
+    # Without kinds, no-op far away takes a cluster of its own and the paper's rule makes it
+    # an outlier; with kinds it is not clustered, so all k clusters are real roles.
+    blind = fit_role_action_spaces(corridor_like(), 3, 0, None, "paper")
+    assert len(blind.roles) == 2
+    fit = fit_role_action_spaces(corridor_like(), 3, 0, None, "paper", CORRIDOR_KINDS)
+    assert len(fit.roles) == 3 and all(NOOP in r for r in fit.roles)
+    assert fit.labels[NOOP] >= len(fit.roles)
+
+
+def test_authors_rule_drops_small_clusters_but_keeps_their_actions() -> None:
+    # Clusters: {stop, move_n} (1 member besides stop: dropped), {move_s, move_e, move_w}
+    # (3: kept, with stop and the moves), {attacks}: kept with stop and moves too.
+    z = grouped([[1, 2], [3, 4, 5], ATTACKS], seed=2)
+    fit = fit_role_action_spaces(z, 3, 0, None, "authors", CORRIDOR_KINDS)
+    walk = {NOOP, STOP, *MOVES}
+    assert as_sets(fit.roles) == {frozenset(walk), frozenset(walk | set(ATTACKS))}
+    # A lone attack in a cluster of its own is in no kept role: it joins every role, where
+    # the released code would leave it unreachable.
+    z = grouped([[2, 3], [4, 5], [1, *ATTACKS[1:]], [ATTACKS[0]]], seed=5)
+    fit = fit_role_action_spaces(z, 4, 0, None, "authors", CORRIDOR_KINDS)
+    assert len(fit.roles) == 3
+    assert all(ATTACKS[0] in r and NOOP in r for r in fit.roles)
+
+
+def test_authors_rule_with_no_surviving_cluster_restricts_nothing() -> None:
+    kinds = (ActionKind.NOOP, ActionKind.STOP, ActionKind.MOVE, ActionKind.TARGET)
+    fit = fit_role_action_spaces(noise_z(4), 3, 0, None, "authors", kinds)
+    assert fit.roles == [[0, 1, 2, 3]]
+
+
+def test_authors_rule_needs_action_kinds() -> None:
+    with pytest.raises(ValueError, match="action kinds"):
+        fit_role_action_spaces(noise_z(6), 2, 0, None, "authors")
+    with pytest.raises(ValueError, match="action_kinds has 2 entries for 6"):
+        fit_role_action_spaces(noise_z(6), 2, 0, None, "paper", CORRIDOR_KINDS[:2])
 
 
 @pytest.mark.parametrize(

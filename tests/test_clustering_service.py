@@ -21,6 +21,7 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
+from rode.envs.base import ActionKind
 from rode.role_action_spaces import ClusteringUnavailable, FitRequest
 from services.clustering.client import GrpcClusterer, check_health, make_channel
 from services.clustering.proto import SERVICE_NAME, pb2, pb2_grpc
@@ -162,6 +163,28 @@ def test_grow_k_outlier_rule_over_grpc(stub) -> None:
     assert roles == [[0, 1, 2, 9, 10], [3, 4, 5, 9, 10], [6, 7, 8, 9, 10]]
 
 
+def test_authors_rule_and_masked_heads_over_grpc(server: Server) -> None:
+    # corridor's layout: no-op, stop, 4 moves, 4 targets. The moves pair up (2 members each:
+    # kept as they are), the targets form a role that can also stop and move.
+    kinds = ("noop", "stop", "move", "move", "move", "move", "target", "target", "target")
+    z = np.zeros((9, 3))
+    z[[3, 5]], z[[2, 4]], z[[1, 6, 7, 8]] = (10, 0, 0), (0, 10, 0), (0, 0, 10)
+    z[0] = (50, 50, 50)  # no-op: never trained, far from everything; it is not clustered
+    with GrpcClusterer(server.address, token=TOKEN, retries=0) as client:
+        fit = client.fit(FitRequest(z, 3, 0, None, "authors", tuple(map(ActionKind, kinds))))
+        assert sorted(fit.roles) == [[0, 1, 2, 3, 4, 5, 6, 7, 8], [0, 2, 4], [0, 3, 5]]
+        # a refit with two roles: the head the third one held stays masked, the rest keep
+        # their heads
+        z2 = z.copy()
+        z2[[2, 4]] = (0, 0, 10)
+        again = client.fit(
+            FitRequest(z2, 2, 0, fit.roles, "authors", tuple(map(ActionKind, kinds)))
+        )
+        head = fit.roles.index([0, 3, 5])
+        assert again.roles[head] == [0, 3, 5]
+        assert again.roles.count([]) == 1
+
+
 def _bad(field_values: dict) -> object:
     m = pb2.Matrix(rows=4, cols=2, values=[0.0, 0, 0, 1, 5, 5, 5, 6])
     req = pb2.FitRolesRequest(action_representations=m, k=2)
@@ -173,6 +196,8 @@ def _bad(field_values: dict) -> object:
             setattr(req.action_representations, key, value)
         elif key == "previous":
             req.previous.extend(pb2.RoleSpace(actions=a) for a in value)
+        elif key == "action_kinds":
+            req.action_kinds.extend(value)
         elif key == "no_matrix":
             req.ClearField("action_representations")
         else:
@@ -191,8 +216,10 @@ def _bad(field_values: dict) -> object:
         ({"no_matrix": True}, "action_representations"),
         ({"k": 5}, "k"),
         ({"previous": [[0, 1], [2, 4]]}, "previous[1].actions[1]"),
-        ({"previous": [[]]}, "previous[0].actions"),
         ({"outlier_rule": "grow"}, "outlier_rule"),
+        ({"outlier_rule": "authors"}, "action_kinds"),
+        ({"action_kinds": ["noop", "stop", "move"]}, "action_kinds"),
+        ({"action_kinds": ["noop", "stop", "jump", "move"]}, "action_kinds[2]"),
     ],
 )
 def test_invalid_requests(stub, change: dict, field: str) -> None:

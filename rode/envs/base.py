@@ -9,9 +9,23 @@ target of a truncated episode need it.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Protocol
 
 import numpy as np
+
+
+class ActionKind(StrEnum):
+    """What an action does, as far as role action spaces care (``outlier_rule: authors``).
+
+    SMAC's layout is 0 no-op, 1 stop, 2-5 moves, 6+ one per target; naming the kinds lets the
+    clustering treat them alike on any env without hard-coding those indices.
+    """
+
+    NOOP = "noop"  # the action of dead agents
+    STOP = "stop"
+    MOVE = "move"
+    TARGET = "target"  # attack (or heal) one particular unit
 
 
 @dataclass(frozen=True)
@@ -27,6 +41,8 @@ class EnvSpec:
     # Human-readable meaning of each action (e.g. "attack:zergling"): for plots, and for
     # rode.transfer, which matches the actions of two maps by it.
     action_labels: tuple[str, ...] = field(default=())
+    # The kind of each action; () where the env does not say (a PettingZoo env, say).
+    action_kinds: tuple[ActionKind, ...] = field(default=())
 
 
 @dataclass

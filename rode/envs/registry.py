@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from rode.config import ENV_OPTION_KEYS
+from rode.config import AUTHORS_PRESET, ENV_OPTION_KEYS
 from rode.envs.base import BatchedEnv
 
 
@@ -61,7 +61,8 @@ def known_names() -> list[str]:
 
 
 def map_preset(name: str) -> dict[str, Any]:
-    """Config overrides a map asks for (the paper's k and epsilon anneal per map)."""
+    """Config overrides a map asks for: the paper's k and epsilon anneal per map, and on
+    skirmish (which names its action kinds) the released code's choices, ``AUTHORS_PRESET``."""
     from rode.envs import toy
 
     if name in toy.TASKS:
@@ -70,5 +71,5 @@ def map_preset(name: str) -> dict[str, Any]:
     if map_name is not None:
         from rode.envs import skirmish
 
-        return skirmish.map_preset(map_name)
+        return {**AUTHORS_PRESET, **skirmish.map_preset(map_name)}
     return {}

@@ -112,6 +112,7 @@ class GrpcClusterer:
             previous=[pb2.RoleSpace(actions=list(map(int, r))) for r in request.previous or []],
             previous_version=self.last_version,
             outlier_rule=request.outlier_rule,
+            action_kinds=[str(kind) for kind in request.action_kinds],
         )
 
     def fit(self, request: FitRequest) -> RoleFit:

@@ -21,7 +21,8 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
 
-from rode.config import OUTLIER_RULES
+from rode.config import OUTLIER_RULES, OutlierRule
+from rode.envs.base import ActionKind
 from rode.role_action_spaces import FitRequest
 from services.clustering.proto import SERVICE_NAME, pb2, pb2_grpc
 from services.clustering.worker import FitCancelled, WorkerPool
@@ -109,19 +110,29 @@ def validate_request(request: Any) -> FitRequest:
     if request.k > m.rows:
         raise ValueError(f"k: {request.k} is larger than the number of actions ({m.rows})")
     previous = []
-    for i, space in enumerate(request.previous):
-        if not space.actions:
-            raise ValueError(f"previous[{i}].actions: empty role action space")
+    for i, space in enumerate(request.previous):  # an empty space is a masked role head
         for j, a in enumerate(space.actions):
             if a >= m.rows:
                 raise ValueError(
                     f"previous[{i}].actions[{j}]: action {a} is out of range for {m.rows} actions"
                 )
         previous.append(sorted(set(space.actions)))
-    rule = request.outlier_rule or "paper"
+    rule = request.outlier_rule or OutlierRule.PAPER
     if rule not in OUTLIER_RULES:
         raise ValueError(f"outlier_rule: {rule!r} is not one of {', '.join(OUTLIER_RULES)}")
-    return FitRequest(z, int(request.k), int(request.seed), previous or None, rule)
+    kinds = list(request.action_kinds)
+    if kinds and len(kinds) != m.rows:
+        raise ValueError(f"action_kinds: {len(kinds)} kinds for {m.rows} actions")
+    for i, kind in enumerate(kinds):
+        if kind not in tuple(ActionKind):
+            raise ValueError(
+                f"action_kinds[{i}]: {kind!r} is not one of {', '.join(tuple(ActionKind))}"
+            )
+    if rule == OutlierRule.AUTHORS and not kinds:
+        raise ValueError("action_kinds: outlier_rule 'authors' needs the kind of every action")
+    return FitRequest(
+        z, int(request.k), int(request.seed), previous or None, rule, tuple(map(ActionKind, kinds))
+    )
 
 
 class RoleClusteringServicer(pb2_grpc.RoleClusteringServicer):

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from rode.envs.base import EnvSpec, StepBatch, first_step
+from rode.envs.base import ActionKind, EnvSpec, StepBatch, first_step
 from rode.envs.skirmish.ai import enemy_orders
 from rode.envs.skirmish.core import Battles
 from rode.envs.skirmish.maps import N_MOVE_ACTIONS, MapDef, get_map
@@ -22,6 +22,12 @@ def action_labels(m: MapDef) -> tuple[str, ...]:
     base = ["noop", "stop", "move_n", "move_s", "move_e", "move_w"]
     # Medivacs read slot 6+j as "heal ally j"; ``heal_labels`` names those meanings.
     return (*base, *[f"attack:{t}" for t in m.enemy_types])
+
+
+def action_kinds(m: MapDef) -> tuple[ActionKind, ...]:
+    """SMAC's action layout as kinds: no-op, stop, four moves, then one per target."""
+    k = ActionKind
+    return (k.NOOP, k.STOP, *[k.MOVE] * 4, *[k.TARGET] * m.n_enemies)
 
 
 def heal_labels(m: MapDef) -> tuple[str, ...]:
@@ -62,6 +68,7 @@ class SkirmishBatchedEnv:
             n_actions=m.n_actions,
             episode_limit=m.episode_limit,
             action_labels=action_labels(m),
+            action_kinds=action_kinds(m),
         )
         self.max_reward = KILL_REWARD * m.n_enemies + WIN_REWARD + self.core.total_enemy_hp
         self.reward_scale = self.max_reward / REWARD_SCALE_RATE
@@ -187,4 +194,11 @@ def make_batched(map_name: str, num_envs: int, seed: int, **options: Any) -> Ski
     return SkirmishBatchedEnv(map_name, num_envs, seed, **options)
 
 
-__all__ = ["N_MOVE_ACTIONS", "SkirmishBatchedEnv", "action_labels", "heal_labels", "make_batched"]
+__all__ = [
+    "N_MOVE_ACTIONS",
+    "SkirmishBatchedEnv",
+    "action_kinds",
+    "action_labels",
+    "heal_labels",
+    "make_batched",
+]

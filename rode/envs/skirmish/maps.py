@@ -303,7 +303,8 @@ def get_map(name: str) -> MapDef:
 
 
 def map_preset(map_name: str) -> dict[str, int]:
-    """RODE's per-map settings: k = 2 vs a single enemy, 3 vs one enemy type, 5 vs several."""
+    """RODE's per-map settings: k = 2 vs a single enemy, 3 vs one enemy type, 5 vs several;
+    epsilon anneals over 500K on the paper's slow maps, and so re-anneals after the fit."""
     m = get_map(map_name)
     if m.n_enemies == 1:
         k = 2
@@ -312,7 +313,10 @@ def map_preset(map_name: str) -> dict[str, int]:
     else:
         k = 5
     anneal = 500_000 if m.name in _SLOW_ANNEAL else 50_000
-    return {"n_roles": k, "epsilon_anneal_steps": anneal}
+    preset = {"n_roles": k, "epsilon_anneal_steps": anneal}
+    if m.name in _SLOW_ANNEAL:
+        preset["epsilon_reanneal_steps"] = anneal
+    return preset
 
 
 def _plural(unit: str, n: int) -> str:
