@@ -182,6 +182,15 @@ def lambda_returns(
     return own @ weights.T
 
 
+def check_env_supports(config: Config, spec: EnvSpec) -> None:
+    """A ConfigError, before any training, for choices this env cannot serve."""
+    if config.uses_roles and config.outlier_rule == OutlierRule.AUTHORS and not spec.action_kinds:
+        raise ConfigError(
+            f"outlier_rule='authors': {spec.name} does not say which actions are no-op, stop,"
+            " move or target; use outlier_rule=paper or grow_k"
+        )
+
+
 class Learner:
     # False runs the update the authors' way, over the whole batch padded to its longest episode
     # (the benchmarks' baseline). The losses are the same either way.
@@ -195,15 +204,7 @@ class Learner:
         device: str = "cpu",
     ) -> None:
         self.spec, self.config, self.device = spec, config, torch.device(device)
-        if (
-            config.uses_roles
-            and config.outlier_rule == OutlierRule.AUTHORS
-            and not spec.action_kinds
-        ):
-            raise ConfigError(
-                f"outlier_rule='authors': {spec.name} does not say which actions are no-op, stop,"
-                " move or target; use outlier_rule=paper or grow_k"
-            )
+        check_env_supports(config, spec)
         self.clusterer = clusterer or LocalClusterer()
         self.networks = RodeNetworks(spec, config).to(self.device)
         self.target = copy.deepcopy(self.networks).requires_grad_(False)

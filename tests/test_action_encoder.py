@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from sklearn.cluster import KMeans
 from sklearn.metrics import adjusted_rand_score
@@ -60,3 +61,22 @@ def test_loss_ignores_masked_steps_and_agents() -> None:
     garbage[0, 1, 1] = 1e6  # a dead agent's target
     garbage[0, 2] = -1e6  # a padded step
     assert torch.allclose(enc.loss(obs, actions, garbage, reward, mask, 10.0), base)
+
+
+def test_reward_weight_lambda_e_scales_the_reward_term() -> None:
+    """L_e = obs error + lambda_e * reward error, as the learner trains it: linear in lambda_e
+    (``forward_model_reward_weight``) with the reward error as its slope."""
+    env = make_env(NAME, 4, seed=1)
+    probe = Learner(env.spec, Config(**map_preset(NAME), map=NAME).validate())
+    buffer = EpisodeBuffer(50, seed=1)
+    for ep in run_episodes(Actor(env, probe.networks, 5, seed=1), 16, epsilon=1.0):
+        buffer.add(ep)
+    batch = buffer.sample(8)
+    losses = {}
+    for weight in (0.0, 1.0, 10.0):
+        torch.manual_seed(3)  # the same initial forward model for every weight
+        config = Config(**map_preset(NAME), map=NAME, forward_model_reward_weight=weight)
+        losses[weight] = Learner(env.spec, config.validate())._train_forward_model(batch)
+    slope = losses[1.0] - losses[0.0]
+    assert slope > 1e-4
+    assert losses[10.0] - losses[0.0] == pytest.approx(10 * slope, rel=1e-4)

@@ -78,6 +78,8 @@ def test_bad_input_subprocess(extra: list[str], named: str, tmp_path: Path) -> N
         (["--set", "algo=ppo"], "algo"),
         (["--set", "n_roles=1"], "n_roles"),
         (["--set", "novalue"], "novalue"),
+        (["--map", "mpe2/simple_spread_v4", "--set", "outlier_rule=authors"], "outlier_rule"),
+        (["--set", "epsilon_reanneal_steps=0"], "epsilon_reanneal_steps"),
         (["--config", "{tmp}/missing.yaml"], "missing.yaml"),
         (["--config", "{tmp}/badkey.yaml"], "not_a_key"),
     ],

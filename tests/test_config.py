@@ -122,3 +122,32 @@ def test_fixed_size_observation_keys() -> None:
             apply(Config(), {key: -1}).validate()
         with pytest.raises(UnknownEnvError, match=key):
             make_env("toy/rendezvous", 1, 0, **apply(Config(), {key: 3}).env_options())
+
+
+def test_epsilon_resets_at_the_fit_and_anneals_again() -> None:
+    cfg = Config(epsilon_reset_at_fit=True, epsilon_reanneal_steps=70_000).validate()
+    assert cfg.clustering_start_steps == cfg.epsilon_anneal_steps == 50_000
+    assert cfg.epsilon_at(25_000) == pytest.approx(0.525)
+    assert cfg.epsilon_at(49_999) == pytest.approx(0.05, abs=1e-4)
+    assert cfg.epsilon_at(50_000) == 1.0  # t_e: back to the start
+    assert cfg.epsilon_at(85_000) == pytest.approx(0.525)
+    assert cfg.epsilon_at(120_000) == cfg.epsilon_at(900_000) == pytest.approx(0.05)
+    assert Config().epsilon_at(60_000) == pytest.approx(0.05)  # no reset by default
+    qmix = Config(algo="qmix", epsilon_reset_at_fit=True)
+    assert qmix.epsilon_at(60_000) == pytest.approx(0.05)  # no roles, no fit, no reset
+
+
+def test_skirmish_maps_start_from_the_authors_choices() -> None:
+    corridor = build_config("corridor", map_preset("corridor"))
+    assert corridor.outlier_rule == "authors" and corridor.epsilon_reset_at_fit
+    assert corridor.epsilon_reanneal_steps == 70_000
+    slow = build_config("3s5z_vs_3s6z", map_preset("3s5z_vs_3s6z"))
+    assert slow.epsilon_anneal_steps == slow.epsilon_reanneal_steps == 500_000
+    paper = build_config(
+        "corridor",
+        map_preset("corridor"),
+        sets=parse_sets(["outlier_rule=paper", "epsilon_reset_at_fit=false"]),
+    )
+    assert paper.outlier_rule == "paper" and not paper.epsilon_reset_at_fit
+    toy = build_config("toy/rendezvous", map_preset("toy/rendezvous"))  # no action kinds
+    assert toy.outlier_rule == "paper" and not toy.epsilon_reset_at_fit

@@ -1,4 +1,5 @@
-"""The role TD target (paper Eq. 4) against hand-computed values, both return forms."""
+"""TD targets against hand-computed values: the role TD (paper Eq. 4) in both return forms,
+and the action TD's max over the next role's action space (Eq. 6)."""
 
 from __future__ import annotations
 
@@ -134,3 +135,30 @@ def test_smdp_role_target(terminated: bool, monkeypatch: pytest.MonkeyPatch) -> 
     expected2 = [1 + g * 1 + g**2 * 2, 1.0]
     assert y[0].tolist() == pytest.approx(expected1)
     assert y[1, :2].tolist() == pytest.approx(expected2)
+
+
+def test_action_target_max_is_over_the_next_roles_space(monkeypatch: pytest.MonkeyPatch) -> None:
+    """One agent, actions {0, 1}, role 0 = {0} and role 1 = {1}, both always available. Every
+    Q-value is known: the online net prefers action 1 and values the taken action 0 at 0; the
+    target values action 0 at 10 and action 1 at 20; Q_tot is the sum. An agent in role 0 at
+    t + 1 may only bootstrap from action 0 (10), one in role 1 from action 1 (20)."""
+    config = Config(algo="rode", n_roles=2, role_interval=5, gamma=0.5).validate()
+    learner = Learner(SPEC, config)
+    learner._set_role_masks([[0], [1]])
+    batch = collate([_episode([1.0, 1.0], False, {}), _episode([1.0, 1.0], False, {})])
+    batch.roles[1] = 1  # episode 1 holds role 1 throughout
+    net, tgt = learner.networks, learner.target
+    monkeypatch.setattr(net, "action_values", lambda h, roles: h[..., :2] * 0 + ONLINE_Q)
+    monkeypatch.setattr(tgt, "action_values", lambda h, roles: h[..., :2] * 0 + TARGET_Q)
+    net.mixer = tgt.mixer = _SumMixer(1.0)
+    p = learner.packing(batch)
+    rows = torch.zeros(int(p.keep.sum()), 1, config.hidden_dim)
+    seen: list[torch.Tensor] = []
+    real = learner_mod.masked_mean
+    monkeypatch.setattr(learner_mod, "masked_mean", lambda x, m: seen.append(x) or real(x, m))
+    learner._action_td(batch, p, Hidden(rows, rows), Hidden(rows, rows))
+    y = seen[0].sqrt()  # Q_tot of the taken action is 0, so each squared error is y^2
+    assert y.tolist() == pytest.approx([1 + 0.5 * 10] * 2 + [1 + 0.5 * 20] * 2)
+
+
+ONLINE_Q, TARGET_Q = torch.tensor([0.0, 1.0]), torch.tensor([10.0, 20.0])

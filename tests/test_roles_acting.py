@@ -157,3 +157,31 @@ def test_allowed_actions_and_roles_directly() -> None:
     allowed = net.allowed_actions(avail, roles)
     assert allowed.tolist() == [[[False, False, True, False]], [[False, False, True, True]]]
     assert net.allowed_roles(avail).tolist() == [[[True, True, False]], [[False, True, False]]]
+
+
+@pytest.mark.parametrize("epsilon", [1.0, 0.0])
+def test_roles_without_an_available_action_are_never_chosen(
+    epsilon: float, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """At every role boundary an agent whose env mask leaves role j no action does not take
+    role j, explored or greedy, even when the selector values role j most."""
+    env = MaskedEnv(8, seed=5)
+    learner = fitted_learner(env.spec, [[0, 1], [2, 3], [4, 5]], role_interval=2)
+    net = learner.networks
+    spaces = learner.role_action_spaces
+    favourite = next(j for j, s in enumerate(spaces) if 0 not in s)  # 0 is always available
+    boost = torch.zeros(net.n_roles)
+    boost[favourite] = 100.0
+    real_values = net.role_values
+    monkeypatch.setattr(net, "role_values", lambda h: real_values(h) + boost)
+    actor = Actor(env, net, 2, seed=6)
+    episodes = collect(actor, 32, epsilon)
+    boundaries = unavailable = 0
+    for ep in episodes:
+        for t in range(0, ep.length, 2):
+            for i in range(env.n):
+                boundaries += 1
+                role_space = spaces[int(ep.roles[t, i])]
+                assert ep.avail[t, i, role_space].any(), (t, i, ep.roles[t, i])
+                unavailable += not ep.avail[t, i, spaces[favourite]].any()
+    assert unavailable > 0.1 * boundaries  # the favourite really was often out of reach

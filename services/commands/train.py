@@ -156,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
             trainer.restore(resume)
         with _stop_on_signal(trainer.request_stop):
             final = trainer.run()
-    except UnknownEnvError as exc:
+    except (UnknownEnvError, ConfigError) as exc:
         raise UsageError(str(exc)) from None
     finally:
         if server is not None:

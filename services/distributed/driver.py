@@ -21,6 +21,7 @@ from ray.exceptions import GetTimeoutError, RayActorError, RayError
 from rode.checkpoint import Checkpoint
 from rode.config import Config
 from rode.envs.registry import make_env
+from rode.learner import check_env_supports
 from rode.local_trainer import EVAL_SEED_OFFSET, PROGRESS_SECONDS, Progress
 from rode.reporting import RunRecord, append_row, run_metadata, say, write_run_plots
 from services.distributed import metrics
@@ -79,6 +80,7 @@ class DistributedTrainer:
         env = make_env(config.map, 1, config.seed, **config.env_options())
         self.spec = env.spec
         env.close()
+        check_env_supports(config, self.spec)
         self.tags = {"map": config.map, "run": options.run}
         self.progress = Progress(
             next_log=config.log_interval, next_checkpoint=config.checkpoint_interval
