@@ -62,7 +62,9 @@ sys.path.insert(0, str(ROOT))
 
 from rode.analysis import attack_type_ari, moves_attacks_ari  # noqa: E402
 from rode.checkpoint import read_metadata, write_checkpoint  # noqa: E402
-from rode.config import ALGOS  # noqa: E402
+from rode.config import ALGOS, OUTLIER_RULES, OutlierRule  # noqa: E402
+from rode.envs.skirmish import get_map  # noqa: E402
+from rode.envs.skirmish.batched import action_kinds  # noqa: E402
 from rode.plots import plot_value_estimates  # noqa: E402
 from rode.role_action_spaces import fit_role_action_spaces  # noqa: E402
 from services.registry import RegistryError, open_registry  # noqa: E402
@@ -562,7 +564,7 @@ def _markdown(table: list[dict]) -> str:
             "ari_attack_types",
             "ari_moves_attacks",
             "role_action_spaces",
-            "role_action_spaces_grow_k",
+            *(f"role_action_spaces_{rule}" for rule in OUTLIER_RULES),
         )
         if any(k in row for row in table)
     ]
@@ -658,6 +660,20 @@ def _spaces_text(spaces: list[list[int]], labels: list[str]) -> str:
     return "; ".join("{" + r + "}" for r in roles)
 
 
+def _other_rules(z: np.ndarray, config: dict, labels: list[str]) -> dict[str, str]:
+    """What the other cluster rules make of the same z (the outliers and authors grids)."""
+    kinds = action_kinds(get_map(config["map"]))
+    own = config.get("outlier_rule", OutlierRule.PAPER)
+    k, seed = config["n_roles"], config["seed"]
+    return {
+        f"role_action_spaces_{rule}": _spaces_text(
+            fit_role_action_spaces(z, k, seed, None, rule, kinds).roles, labels
+        )
+        for rule in OUTLIER_RULES
+        if rule != own
+    }
+
+
 def _summary(queue: Queue, run: Run) -> dict[str, object]:
     """What a run reached: its budget, steps done, wall time and last test win rate."""
     lines = (queue.run_dir(run) / "metrics.jsonl").read_text().splitlines()
@@ -675,11 +691,8 @@ def _summary(queue: Queue, run: Run) -> dict[str, object]:
             "role_action_spaces": _spaces_text(fit["role_action_spaces"], labels),
         }
         config = json.loads((queue.run_dir(run) / "run.json").read_text())["config"]
-        if run.ablation in ("none", "no_repr") and config.get("outlier_rule") != "grow_k":
-            # What the other outlier rule makes of the same z (the outliers experiment).
-            k, seed = config["n_roles"], config["seed"]
-            grown = fit_role_action_spaces(np.array(z), k, seed, outlier_rule="grow_k")
-            at_t_e["role_action_spaces_grow_k"] = _spaces_text(grown.roles, labels)
+        if run.ablation in ("none", "no_repr"):
+            at_t_e |= _other_rules(np.array(z), config, labels)
     return {
         "run": run.name,
         "map": run.map,

@@ -47,6 +47,15 @@ class ActionEncoder(nn.Module):
         index = others.nonzero()[:, 1].view(n, n - 1)  # row i: every agent but i
         return one_hot[..., index, :].flatten(-2)
 
+    def predict(
+        self, obs: torch.Tensor, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """p_o and p_r of [z_{a_i}, o_i, a_{-i}]: o_i' [..., n, o] and r per agent [..., n]."""
+        z = self.representations()[actions]
+        h = self.context(torch.cat([obs, self.other_actions(actions)], dim=-1))
+        hz = torch.cat([h, z], dim=-1)
+        return self.p_o(hz), self.p_r(hz).squeeze(-1)
+
     def loss(
         self,
         obs: torch.Tensor,  # [B, T, n, o]
@@ -56,10 +65,8 @@ class ActionEncoder(nn.Module):
         mask: torch.Tensor,  # [B, T, n] filled step and alive agent
         reward_weight: float,
     ) -> torch.Tensor:
-        z = self.representations()[actions]
-        h = self.context(torch.cat([obs, self.other_actions(actions)], dim=-1))
-        hz = torch.cat([h, z], dim=-1)
-        obs_err = (self.p_o(hz) - next_obs).pow(2).sum(-1)
-        reward_err = (self.p_r(hz).squeeze(-1) - reward.unsqueeze(-1)).pow(2)
+        obs_pred, reward_pred = self.predict(obs, actions)
+        obs_err = (obs_pred - next_obs).pow(2).sum(-1)
+        reward_err = (reward_pred - reward.unsqueeze(-1)).pow(2)
         per_agent = obs_err + reward_weight * reward_err
         return (per_agent * mask).sum() / mask.sum().clamp(min=1)

@@ -3,10 +3,14 @@
 Actions with similar effects get similar representations z_a, so clustering {z_a} factors the
 action space. What becomes of the clusters is ``Config.outlier_rule``:
 
-- ``authors`` (the default): the post-processing of the authors' released code, which made the
-  paper's figures. Count each cluster's members other than no-op and stop: a cluster of 2 is a
-  role as it is; a cluster of 3 or more is a role with stop and every move added (so a big
-  attack role can still walk to its targets); a cluster of at most 1 is dropped.
+- ``authors`` (skirmish's default): the post-processing of the authors' released code, which
+  made the paper's figures. Count each cluster's members other than no-op and stop: a cluster
+  of 2 is a role as it is; a cluster of 3 or more is a role with stop and every move added (so
+  a big attack role can still walk to its targets); a cluster of at most 1 is dropped. When
+  fewer than two roles survive, k-means reruns with k+1, k+2, ... clusters until two do (the
+  smallest such count): on skirmish every move direction has an effect of its own, k-means
+  spends k-1 clusters on single moves, and the attack types only part at a larger k (on
+  3s5z_vs_3s6z at 6 or 7, where the stalker attacks and the zealot attacks become two roles).
 - ``paper``: the paper's text. A cluster of a single action is an outlier and joins every other
   cluster; on corridor this gave {stop, attack x24}, {move_s, move_w}, {move_n, move_e}, so a
   zealot in the attack role could not walk and one in a move role could not attack.
@@ -23,13 +27,13 @@ action indices.
 What the released code does and this does not copy: it drops the actions of dropped clusters
 from every role (an action in a cluster of its own is then never taken greedily), and when
 fewer than 3 roles survive it appends copies of the first two (or fails with none). Here
-actions that no kept role holds join every role, as the paper's outliers do, and when no
-cluster survives there is one role with every action.
+actions that no kept role holds join every role, as the paper's outliers do, k grows until two
+roles survive (above), and when none ever does there is one role with every action.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -40,6 +44,9 @@ from sklearn.metrics import silhouette_score
 
 from rode.config import AUTO_MAX_ROLES, OUTLIER_RULES, OutlierRule
 from rode.envs.base import ActionKind
+
+# The authors' rule keeps growing k until this many roles survive (module docstring).
+MIN_ROLES = 2
 
 
 @dataclass(frozen=True)
@@ -76,22 +83,27 @@ def _choose_k(z: np.ndarray, seed: int, k_max: int = AUTO_MAX_ROLES) -> int:
     return best_k
 
 
-def _multi_action_clusters(labels: np.ndarray) -> int:
-    return int((np.bincount(labels) > 1).sum())
-
-
-def _kmeans_roles(z: np.ndarray, k: int, seed: int) -> tuple[np.ndarray, float]:
-    """k-means labels with k multi-action clusters (or as many as any count up to n-1 gives)."""
+def _grow_k(
+    z: np.ndarray, k: int, seed: int, roles_of: Callable[[np.ndarray], int], target: int
+) -> tuple[np.ndarray, float]:
+    """k-means labels with k clusters, or with k+1, k+2, ... until ``target`` of them become
+    roles (``roles_of(labels)``); never more roles than k. The smallest such count wins, else
+    the one that gives the most roles."""
     labels, _, inertia = _kmeans(z, k, seed)
-    best = (_multi_action_clusters(labels), labels, inertia)
+    best = (roles_of(labels), labels, inertia)
     for clusters in range(k + 1, len(z)):
-        if best[0] == k:
+        if best[0] >= target:
             break
         labels, _, inertia = _kmeans(z, clusters, seed)
-        multi = _multi_action_clusters(labels)
-        if best[0] < multi <= k:
-            best = (multi, labels, inertia)
+        n = roles_of(labels)
+        if best[0] < n <= k:
+            best = (n, labels, inertia)
     return best[1], best[2]
+
+
+def _clusters(labels: np.ndarray, actions: list[int]) -> list[list[int]]:
+    """k-means labels over ``actions`` to each cluster's action list."""
+    return [[actions[i] for i in np.flatnonzero(labels == c)] for c in range(int(labels.max()) + 1)]
 
 
 def paper_roles(clusters: list[list[int]]) -> dict[int, list[int]]:
@@ -183,16 +195,19 @@ def fit_role_action_spaces(
         raise ValueError(f"k={k} is larger than the number of actions clustered ({len(clustered)})")
     zc = z[clustered]
     requested_k, k = k, k or _choose_k(zc, seed)
-    if outlier_rule == OutlierRule.GROW_K:
-        raw, inertia = _kmeans_roles(zc, k, seed)
+    if outlier_rule == OutlierRule.AUTHORS:
+
+        def rule(clusters: list[list[int]]) -> dict[int, list[int]]:
+            return authors_roles(clusters, kinds)
+
+        target = MIN_ROLES
     else:
-        raw, _, inertia = _kmeans(zc, k, seed)
-    clusters = [[clustered[i] for i in np.flatnonzero(raw == c)] for c in range(int(raw.max()) + 1)]
-    by_cluster = (
-        authors_roles(clusters, kinds)
-        if outlier_rule == OutlierRule.AUTHORS
-        else paper_roles(clusters)
+        rule, target = paper_roles, k if outlier_rule == OutlierRule.GROW_K else 0
+    raw, inertia = _grow_k(
+        zc, k, seed, lambda labels: len(rule(_clusters(labels, clustered))), target
     )
+    clusters = _clusters(raw, clustered)
+    by_cluster = rule(clusters)
     roles = list(by_cluster.values()) or [list(range(n))]
     covered = set().union(*roles)
     spare = [a for a in range(n) if a not in covered]  # noop, and actions no kept role holds

@@ -151,6 +151,23 @@ def test_authors_rule_drops_small_clusters_but_keeps_their_actions() -> None:
     assert all(ATTACKS[0] in r and NOOP in r for r in fit.roles)
 
 
+def test_authors_rule_grows_k_until_two_roles_survive() -> None:
+    # 3s5z_vs_3s6z-like: four far-apart single moves, then the stalker attacks and the zealot
+    # attacks close together (stop among them). k = 5 spends four clusters on the moves and
+    # leaves the attacks one role; six clusters split the attack types into two roles.
+    kinds = action_kinds(get_map("3s5z_vs_3s6z"))  # noop, stop, 4 moves, 3 stalkers, 6 zealots
+    stalkers, zealots = [6, 7, 8], list(range(9, 15))
+    z = np.zeros((15, 4))
+    z[2:6] = 40 * np.eye(4)
+    z[stalkers], z[[1, *zealots]] = (0, 0, 1, -1), (0, 0, -1, 1)
+    z += 0.01 * np.random.default_rng(0).normal(size=z.shape)
+    walk = {0, 1, 2, 3, 4, 5}
+    fit = fit_role_action_spaces(z, 5, 0, None, "authors", kinds)
+    assert as_sets(fit.roles) == {frozenset(walk | set(stalkers)), frozenset(walk | set(zealots))}
+    # the paper's rule on the same z: one role holding every action
+    assert fit_role_action_spaces(z, 5, 0, None, "paper", kinds).roles == [list(range(15))]
+
+
 def test_authors_rule_with_no_surviving_cluster_restricts_nothing() -> None:
     kinds = (ActionKind.NOOP, ActionKind.STOP, ActionKind.MOVE, ActionKind.TARGET)
     fit = fit_role_action_spaces(noise_z(4), 3, 0, None, "authors", kinds)
