@@ -63,6 +63,7 @@ sys.path.insert(0, str(ROOT))
 from rode.analysis import attack_type_ari, moves_attacks_ari  # noqa: E402
 from rode.checkpoint import read_metadata, write_checkpoint  # noqa: E402
 from rode.config import ALGOS, OUTLIER_RULES, OutlierRule  # noqa: E402
+from rode.envs.registry import skirmish_map_name  # noqa: E402
 from rode.envs.skirmish import get_map  # noqa: E402
 from rode.envs.skirmish.batched import action_kinds  # noqa: E402
 from rode.plots import plot_value_estimates  # noqa: E402
@@ -118,6 +119,7 @@ ONE_CHOICE = {
     "noreset": ("outlier_rule=authors", "epsilon_reset_at_fit=false"),
     "paperrule": ("outlier_rule=paper", "epsilon_reset_at_fit=true"),
 }
+NEITHER = ("outlier_rule=paper", "epsilon_reset_at_fit=false")
 
 
 @dataclass(frozen=True)
@@ -217,7 +219,10 @@ EXPERIMENTS: dict[str, list[Run]] = {
             ),
             Run("authors" if m == "MMM2" else "benchmark", m, "qmix", s, 1_000_000),
         )
-    ],
+    ]
+    # Last: neither choice with today's code (no-op out of k-means, dead agents' roles out of
+    # the role mixer), beside the first reproduction's corridor runs, which had neither.
+    + [Run("authors", "corridor", "rode", 0, 1_000_000, sets=NEITHER, tag="neither")],
     "authors_transfer": [
         Run(
             "authors_transfer",
@@ -662,7 +667,8 @@ def _spaces_text(spaces: list[list[int]], labels: list[str]) -> str:
 
 def _other_rules(z: np.ndarray, config: dict, labels: list[str]) -> dict[str, str]:
     """What the other cluster rules make of the same z (the outliers and authors grids)."""
-    kinds = action_kinds(get_map(config["map"]))
+    skirmish = skirmish_map_name(config["map"])
+    kinds = action_kinds(get_map(skirmish)) if skirmish else ()
     own = config.get("outlier_rule", OutlierRule.PAPER)
     k, seed = config["n_roles"], config["seed"]
     return {
@@ -670,7 +676,7 @@ def _other_rules(z: np.ndarray, config: dict, labels: list[str]) -> dict[str, st
             fit_role_action_spaces(z, k, seed, None, rule, kinds).roles, labels
         )
         for rule in OUTLIER_RULES
-        if rule != own
+        if rule != own and (kinds or rule != OutlierRule.AUTHORS)
     }
 
 
