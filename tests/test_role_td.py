@@ -162,3 +162,38 @@ def test_action_target_max_is_over_the_next_roles_space(monkeypatch: pytest.Monk
 
 
 ONLINE_Q, TARGET_Q = torch.tensor([0.0, 1.0]), torch.tensor([10.0, 20.0])
+
+
+def test_dead_agents_roles_do_not_enter_the_role_td() -> None:
+    """Agent 1 is dead from the start: whatever its role encoder says, the role TD is the same
+    (its Q^beta is 0 in Q^beta_tot and in the target); agent 0's does change it."""
+    spec = EnvSpec("pair", n_agents=2, obs_dim=1, state_dim=1, n_actions=2, episode_limit=6)
+    torch.manual_seed(0)
+    learner = Learner(spec, Config(algo="rode", n_roles=2, role_interval=C).validate())
+    learner._set_role_masks([[0, 1], [1]])
+    t = 6
+    episode = Episode(
+        obs=np.zeros((t + 1, 2, 1), np.float32),
+        state=np.arange(t + 1, dtype=np.float32)[:, None],
+        avail=np.ones((t + 1, 2, 2), bool),
+        alive=np.tile([True, False], (t + 1, 1)),
+        actions=np.zeros((t, 2), np.int64),
+        roles=np.tile([0, 1], (t + 1, 1)),
+        reward=np.ones(t, np.float32),
+        terminated=False,
+        battle_won=False,
+    )
+    batch = collate([episode])
+    p = learner.packing(batch)
+    h = torch.randn(t + 1, 2, learner.config.hidden_dim)
+
+    def loss(hidden: torch.Tensor) -> float:
+        with torch.no_grad():
+            return learner._role_td(batch, p, Hidden(hidden, hidden), Hidden(hidden, hidden)).item()
+
+    base = loss(h)
+    other = h.clone()
+    other[:, 1] = torch.randn(t + 1, learner.config.hidden_dim)
+    assert loss(other) == pytest.approx(base, rel=1e-6)
+    other[:, 0] = torch.randn(t + 1, learner.config.hidden_dim)
+    assert loss(other) != pytest.approx(base, rel=1e-3)
