@@ -220,9 +220,14 @@ EXPERIMENTS: dict[str, list[Run]] = {
             Run("authors" if m == "MMM2" else "benchmark", m, "qmix", s, 1_000_000),
         )
     ]
-    # Last: neither choice with today's code (no-op out of k-means, dead agents' roles out of
-    # the role mixer), beside the first reproduction's corridor runs, which had neither.
-    + [Run("authors", "corridor", "rode", 0, 1_000_000, sets=NEITHER, tag="neither")],
+    # Last, two diagnostics: neither choice with today's code (no-op out of k-means, dead
+    # agents' roles out of the role mixer), beside the first reproduction's corridor runs, which
+    # had neither; and the released code's spaces with plain Q-heads, which tells the spaces
+    # from the dot-product heads on corridor's close attack codes (benchmarks/attack_effects.py).
+    + [
+        Run("authors", "corridor", "rode", 0, 1_000_000, sets=NEITHER, tag="neither"),
+        Run("authors", "corridor", "rode", 0, 1_000_000, "no_repr", AUTHORS_SETS),
+    ],
     "authors_transfer": [
         Run(
             "authors_transfer",
