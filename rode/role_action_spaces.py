@@ -35,6 +35,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import Protocol
 
 import numpy as np
@@ -150,9 +151,8 @@ def place_on_heads(
         for i, col in zip(*linear_sum_assignment(-overlap), strict=True):
             slots[used[col]] = int(i)
     left = [i for i in range(len(roles)) if i not in slots]
-    free = [j for j in range(len(previous), len(slots))] + [
-        j for j in range(len(previous)) if slots[j] is None
-    ]
+    masked = [j for j in range(len(previous)) if slots[j] is None]
+    free = [*range(len(previous), len(slots)), *masked]
     for i, j in zip(left, free, strict=False):
         slots[j] = i
     while slots and slots[-1] is None and len(slots) > len(previous):
@@ -196,11 +196,7 @@ def fit_role_action_spaces(
     zc = z[clustered]
     requested_k, k = k, k or _choose_k(zc, seed)
     if outlier_rule == OutlierRule.AUTHORS:
-
-        def rule(clusters: list[list[int]]) -> dict[int, list[int]]:
-            return authors_roles(clusters, kinds)
-
-        target = MIN_ROLES
+        rule, target = partial(authors_roles, kinds=kinds), MIN_ROLES
     else:
         rule, target = paper_roles, k if outlier_rule == OutlierRule.GROW_K else 0
     raw, inertia = _grow_k(
@@ -214,14 +210,12 @@ def fit_role_action_spaces(
     roles = [sorted(set(r) | set(spare)) for r in roles]
     slots = place_on_heads(roles, previous or [], requested_k or AUTO_MAX_ROLES)
     head_of_role = {i: j for j, i in enumerate(slots) if i is not None}
-    head_of_cluster = {c: head_of_role[i] for i, c in enumerate(by_cluster)}
-    labels = np.full(n, -1, dtype=np.int64)
+    label = {c: head_of_role[i] for i, c in enumerate(by_cluster)}
+    unplaced = [c for c in range(len(clusters)) if c not in label]
+    label |= {c: len(slots) + extra for extra, c in enumerate(unplaced)}
+    labels = np.full(n, len(slots) + len(unplaced), dtype=np.int64)  # no-op's, if left out
     for c, members in enumerate(clusters):
-        labels[members] = head_of_cluster.get(c, -1)
-    unplaced = sorted({c for c in range(len(clusters)) if c not in head_of_cluster})
-    for extra, c in enumerate(unplaced):
-        labels[clusters[c]] = len(slots) + extra
-    labels[noop] = len(slots) + len(unplaced)
+        labels[members] = label[c]
     spaces = [roles[i] if i is not None else [] for i in slots]
     return RoleFit(spaces, labels, _silhouette(zc, raw), inertia)
 
