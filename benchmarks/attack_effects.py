@@ -34,9 +34,9 @@ sys.path.insert(0, str(ROOT))
 
 from rode.action_encoder import ActionEncoder  # noqa: E402
 from rode.actor import Actor, run_episodes  # noqa: E402
-from rode.config import build_config  # noqa: E402
+from rode.config import build_config, map_preset  # noqa: E402
 from rode.envs.base import ActionKind  # noqa: E402
-from rode.envs.registry import make_env, map_preset  # noqa: E402
+from rode.envs.registry import make_env  # noqa: E402
 from rode.envs.skirmish import get_map  # noqa: E402
 from rode.episode_buffer import Batch, Episode, EpisodeBuffer  # noqa: E402
 from rode.networks import RodeNetworks  # noqa: E402

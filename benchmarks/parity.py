@@ -28,8 +28,7 @@ import ray
 from results_io import save_result
 
 from rode.checkpoint import Checkpoint
-from rode.config import Config, build_config
-from rode.envs.registry import map_preset
+from rode.config import Config, build_config, map_preset
 from rode.local_trainer import LocalTrainer
 from rode.plots import read_metrics
 from services.distributed.driver import DistributedOptions, DistributedTrainer, connect_ray

@@ -23,8 +23,8 @@ import numpy as np
 import torch
 
 from rode.actor import Actor, run_episodes
-from rode.config import build_config
-from rode.envs.registry import make_env, map_preset
+from rode.config import build_config, map_preset
+from rode.envs.registry import make_env
 from rode.episode_buffer import EpisodeBuffer
 from rode.networks import RodeNetworks
 

@@ -6,7 +6,8 @@
     python benchmarks/reproduce.py report EXP ...        # JSON + PNG into benchmarks/results/
     python benchmarks/reproduce.py values EXP ... [--every-version]  # Q_tot against the return
 
-``--root DIR`` and ``--registry URL`` (before the verb) put run dirs and checkpoints elsewhere.
+``--root DIR``, ``--registry URL`` and ``--artifacts URI`` (before the verb) put run dirs,
+checkpoints and their blobs elsewhere (benchmarks/README.md).
 
 Every run is one ``rode train --local`` process. Its run dir, ``benchmarks/queue/<exp>/<run>``,
 is kept in git (metrics.jsonl, run.json, role_fits.jsonl; logs and PNGs are ignored), and its
@@ -62,13 +63,13 @@ sys.path.insert(0, str(ROOT))
 
 from rode.analysis import attack_type_ari, moves_attacks_ari  # noqa: E402
 from rode.checkpoint import read_metadata, write_checkpoint  # noqa: E402
-from rode.config import ALGOS, OUTLIER_RULES, OutlierRule  # noqa: E402
+from rode.config import Algo, OutlierRule  # noqa: E402
 from rode.envs.registry import skirmish_map_name  # noqa: E402
 from rode.envs.skirmish import get_map  # noqa: E402
 from rode.envs.skirmish.batched import action_kinds  # noqa: E402
 from rode.plots import plot_value_estimates  # noqa: E402
 from rode.role_action_spaces import fit_role_action_spaces  # noqa: E402
-from services.registry import RegistryError, open_registry  # noqa: E402
+from services.registry import Registry, RegistryError, open_registry  # noqa: E402
 
 QUEUE = ROOT / "benchmarks" / "queue"
 REGISTRY = f"file://{ROOT / 'runs' / 'reproduce' / 'registry'}"
@@ -244,10 +245,23 @@ EXPERIMENTS: dict[str, list[Run]] = {
 
 @dataclass(frozen=True)
 class Queue:
-    """Where runs live: run dirs under ``root`` (kept in git), checkpoints in ``registry``."""
+    """Where runs live: run dirs under ``root`` (kept in git), checkpoints in ``registry``
+    (with its blobs under ``artifacts``: a path or any pyarrow.fs URI, e.g. s3://bucket/rode)."""
 
     root: Path
     registry: str
+    artifacts: str | None = None
+
+    def open_registry(self) -> Registry:
+        return open_registry(self.registry, self.artifacts)
+
+    def registry_args(self) -> list[str]:
+        """The registry options of a child ``rode`` command."""
+        return [
+            "--registry",
+            self.registry,
+            *(["--artifacts", self.artifacts] if self.artifacts else []),
+        ]
 
     def run_dir(self, run: Run) -> Path:
         return self.root / run.exp / run.name
@@ -265,7 +279,7 @@ class Queue:
 
     def _latest(self, run: Run) -> int | None:
         try:
-            record = open_registry(self.registry).show(f"{run.name}@latest")
+            record = self.open_registry().show(f"{run.name}@latest")
         except RegistryError:
             return None
         return int(record["metadata"]["env_steps"])
@@ -296,7 +310,7 @@ class Queue:
         cmd = [RODE, "train", "--local", "--map", run.map, "--algo", run.algo]
         cmd += ["--ablation", run.ablation, "--seed", str(run.seed), "--steps", str(steps)]
         cmd += ["--run-dir", str(self.run_dir(run)), "--name", run.name]
-        cmd += ["--registry", self.registry, "--clustering", "inline"]
+        cmd += [*self.registry_args(), "--clustering", "inline"]
         for s in (*COMMON_SETS, *run.sets):
             cmd += ["--set", s]
         ref = self.resume_ref(run)
@@ -305,7 +319,7 @@ class Queue:
     def keep_for_later(self, run: Run) -> None:
         """After a child exits: the latest checkpoint into resume/ unless the run is done."""
         if self._latest(run) is not None:
-            open_registry(self.registry).gc(run.name, KEEP_VERSIONS)
+            self.open_registry().gc(run.name, KEEP_VERSIONS)
         if self.done_steps(run) >= run.steps and not run.keep_checkpoint:
             shutil.rmtree(self.kept(run), ignore_errors=True)
         else:
@@ -323,7 +337,7 @@ class Queue:
         kept = self.kept(run)
         fresh = kept.with_name("resume.tmp")
         shutil.rmtree(fresh, ignore_errors=True)
-        write_checkpoint(fresh, open_registry(self.registry).load(f"{run.name}@latest"))
+        write_checkpoint(fresh, self.open_registry().load(f"{run.name}@latest"))
         shutil.rmtree(kept, ignore_errors=True)
         fresh.rename(kept)
 
@@ -519,7 +533,7 @@ def _eval(queue: Queue, ref: str, *options: str) -> dict:
     """``rode eval REF --json`` on EVAL_EPISODES greedy episodes, with ``options``."""
     cmd = [RODE, "eval", ref, "--json", "--episodes", str(EVAL_EPISODES), *options]
     out = subprocess.run(
-        [*cmd, "--registry", queue.registry], check=True, capture_output=True, text=True, cwd=ROOT
+        [*cmd, *queue.registry_args()], check=True, capture_output=True, text=True, cwd=ROOT
     )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -533,7 +547,7 @@ def _transfer(queue: Queue, run: Run) -> dict[str, dict]:
 def _checkpoints(queue: Queue, run: Run, every_version: bool) -> list[tuple[str, int]]:
     """(reference, env steps) of the run's newest registry version (or of every one), else of
     the checkpoint kept in resume/."""
-    records = open_registry(queue.registry).list(run.name)  # newest first
+    records = queue.open_registry().list(run.name)  # newest first
     if records:
         chosen = records if every_version else records[:1]
         return [(r["ref"], int(r["metadata"]["env_steps"])) for r in chosen]
@@ -567,14 +581,14 @@ def cmd_values(args: argparse.Namespace) -> None:
 
 
 def _markdown(table: list[dict]) -> str:
-    """The experiment's runs as a markdown table (the README's Results tables)."""
+    """The experiment's runs as a markdown table (benchmarks/results/REPORT.md's tables)."""
     extra = [
         k
         for k in (
             "ari_attack_types",
             "ari_moves_attacks",
             "role_action_spaces",
-            *(f"role_action_spaces_{rule}" for rule in OUTLIER_RULES),
+            *(f"role_action_spaces_{rule}" for rule in OutlierRule),
         )
         if any(k in row for row in table)
     ]
@@ -593,7 +607,7 @@ def _markdown(table: list[dict]) -> str:
 
 
 def _medians(table: list[dict]) -> list[dict]:
-    """Each variant's seeds in one row: the medians the README's comparisons quote."""
+    """Each variant's seeds in one row: the medians REPORT.md's comparisons quote."""
     groups: dict[str, list[dict]] = {}
     for row in table:
         groups.setdefault(_variant(row["run"]), []).append(row)
@@ -680,7 +694,7 @@ def _other_rules(z: np.ndarray, config: dict, labels: list[str]) -> dict[str, st
         f"role_action_spaces_{rule}": _spaces_text(
             fit_role_action_spaces(z, k, seed, None, rule, kinds).roles, labels
         )
-        for rule in OUTLIER_RULES
+        for rule in OutlierRule
         if rule != own and (kinds or rule != OutlierRule.AUTHORS)
     }
 
@@ -758,7 +772,7 @@ def _add_filters(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--algos",
         nargs="+",
-        choices=ALGOS,
+        choices=tuple(Algo),
         help="only these algorithms (say, the short QMIX runs where a session has an hour left)",
     )
 
@@ -767,6 +781,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", type=Path, default=QUEUE, help="run dirs (kept in git)")
     ap.add_argument("--registry", default=REGISTRY, help="where checkpoints go")
+    ap.add_argument("--artifacts", help="the registry's blob root: a path or a pyarrow.fs URI")
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("list", help="each run's env steps against its budget")
     p.add_argument("experiments", nargs="*", metavar="EXP", help=ALL_EXPERIMENTS)
@@ -796,7 +811,7 @@ def main() -> None:
     # (argparse rejects an empty nargs="*" list against choices, so these are checked here)
     if unknown := [e for e in args.experiments if e not in EXPERIMENTS]:
         ap.error(f"unknown experiment {unknown[0]!r}: choose from {', '.join(EXPERIMENTS)}")
-    args.queue = Queue(args.root, args.registry)
+    args.queue = Queue(args.root, args.registry, args.artifacts)
     args.func(args)
 
 

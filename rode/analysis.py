@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from rode.config import Ablation, Algo, OutlierRule
+
 TARGET_PREFIXES = ("attack:", "heal:")
 
 
@@ -118,16 +120,17 @@ def curve_labels(runs: Sequence[dict[str, Any]]) -> list[str]:
     (QMIX and VDN have no roles, so no c), and ``TD(lambda)`` when the targets are not 1-step."""
     intervals: dict[str, set[int]] = defaultdict(set)
     for run in runs:
-        if run["algo"] == "rode":
+        if run["algo"] == Algo.RODE:
             intervals[run["map"]].add(int(run["config"]["role_interval"]))
     labels = []
     for run in runs:
         label = run["algo"]
-        if run.get("ablation", "none") != "none":
+        if run.get("ablation", Ablation.NONE) != Ablation.NONE:
             label += f"/{run['ablation']}"
-        if run["algo"] == "rode" and run["config"].get("outlier_rule", "paper") != "paper":
-            label += f" {run['config']['outlier_rule']}"
-        if run["algo"] == "rode" and len(intervals[run["map"]]) > 1:
+        rule = run["config"].get("outlier_rule", OutlierRule.PAPER)
+        if run["algo"] == Algo.RODE and rule != OutlierRule.PAPER:
+            label += f" {rule}"
+        if run["algo"] == Algo.RODE and len(intervals[run["map"]]) > 1:
             label += f" c={run['config']['role_interval']}"
         if run["config"].get("td_lambda", 0):
             label += f" TD({run['config']['td_lambda']:g})"

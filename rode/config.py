@@ -1,24 +1,53 @@
-"""The training configuration: one typed dataclass, the only place defaults are defined.
+"""The training configuration: typed dataclasses, the only place defaults are defined.
+
+``AlgoConfig`` is what the algorithm reads (networks, RODE's roles, optimisation, exploration,
+replay); ``Config`` adds the run (map, seed, length, env batch, intervals, machine knobs). The
+keys stay flat for users: ``--set lr=1e-3``, config files and run.json's ``config`` name fields
+of either the same way.
 
 Precedence, lowest first: these defaults, the map's preset (the paper's k and epsilon anneal),
 a config file (YAML or JSON, flat keys), then ``--set key=value`` and explicit CLI flags.
-Unknown keys and values of the wrong type are errors that name the key.
+Unknown keys and values of the wrong type are errors that name the key. Choices are StrEnums,
+decoded once when a config is built, so files, the CLI and run.json keep their strings.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
-from typing import Any
+from typing import Any, Self, TypeVar, get_type_hints
 
 import yaml
 
-ALGOS = ("rode", "qmix", "vdn")
-ABLATIONS = ("none", "full_spaces", "random_spaces", "no_repr", "full_no_repr", "fc_selector")
-ROLE_RETURNS = ("paper", "smdp")
+from rode.envs import registry
+from rode.envs.skirmish import OBS_OPTIONS
+
+
+class Algo(StrEnum):
+    RODE = "rode"
+    QMIX = "qmix"
+    VDN = "vdn"
+
+
+class Ablation(StrEnum):
+    """The paper's ablations (section 4.2, appendix D); ``ABLATION_FLAGS`` says what each does."""
+
+    NONE = "none"
+    FULL_SPACES = "full_spaces"
+    RANDOM_SPACES = "random_spaces"
+    NO_REPR = "no_repr"
+    FULL_NO_REPR = "full_no_repr"
+    FC_SELECTOR = "fc_selector"
+
+
+class RoleReturn(StrEnum):
+    """The reward of a c-step role block in the role TD."""
+
+    PAPER = "paper"  # the plain sum, discounted by gamma once per block (Eq. 5 as written)
+    SMDP = "smdp"  # discounted within the block, gamma**c across it
 
 
 class OutlierRule(StrEnum):
@@ -29,39 +58,67 @@ class OutlierRule(StrEnum):
     GROW_K = "grow_k"  # the paper's, with singletons not counting toward k
 
 
-OUTLIER_RULES = tuple(OutlierRule)
+class RoleSpaces(StrEnum):
+    """Where the role action spaces come from at t_e."""
+
+    LEARNED = "learned"  # k-means on the action representations
+    FULL = "full"  # every role keeps every action
+    RANDOM = "random"  # random spaces of the learned spaces' sizes
+
+
+@dataclass(frozen=True)
+class AblationFlags:
+    """An ablation as the parts of RODE it keeps or replaces."""
+
+    role_spaces: RoleSpaces
+    action_repr: bool  # role selector and policies score by z_rho / z_a; else plain Q-heads
+    fc_selector: bool  # RODE-FC: the role encoder sees only the current input, no GRU
+
+
+ABLATION_FLAGS: dict[Ablation, AblationFlags] = {
+    Ablation.NONE: AblationFlags(RoleSpaces.LEARNED, action_repr=True, fc_selector=False),
+    Ablation.FULL_SPACES: AblationFlags(RoleSpaces.FULL, action_repr=True, fc_selector=False),
+    Ablation.RANDOM_SPACES: AblationFlags(RoleSpaces.RANDOM, action_repr=True, fc_selector=False),
+    Ablation.NO_REPR: AblationFlags(RoleSpaces.LEARNED, action_repr=False, fc_selector=False),
+    Ablation.FULL_NO_REPR: AblationFlags(RoleSpaces.FULL, action_repr=False, fc_selector=False),
+    Ablation.FC_SELECTOR: AblationFlags(RoleSpaces.LEARNED, action_repr=True, fc_selector=True),
+}
 # The roles allocated with ``n_roles: 0``: the most the silhouette search may pick.
 AUTO_MAX_ROLES = 8
-# The released code's choices where the paper's text is silent or says otherwise (DESIGN.md,
-# ../shared/reference/authors-code-facts.md). Skirmish maps start from them (their preset);
+# The released code's choices where the paper's text is silent or says otherwise (the README's
+# design choices; benchmarks/results/REPORT.md). Skirmish maps start from them (their preset);
 # ``--set outlier_rule=paper --set epsilon_reset_at_fit=false`` is the paper's text.
 AUTHORS_PRESET: dict[str, Any] = {
-    "outlier_rule": OutlierRule.AUTHORS.value,
+    "outlier_rule": OutlierRule.AUTHORS,
     "epsilon_reset_at_fit": True,
     "epsilon_reanneal_steps": 70_000,
 }
-CHOICES = {
-    "algo": ALGOS,
-    "ablation": ABLATIONS,
-    "role_return": ROLE_RETURNS,
-    "outlier_rule": OUTLIER_RULES,
-}
-# Config keys passed to ``make_env``; only skirmish maps understand them.
-ENV_OPTION_KEYS = ("obs_allies", "obs_enemies")
+
+Choice = TypeVar("Choice", bound=StrEnum)
 
 
 class ConfigError(ValueError):
     """A config key or value that cannot be used; the message names the key."""
 
 
+def decode_choice(kind: type[Choice], key: str, value: str) -> Choice:
+    """A choice from its string (a file, the CLI, a request); the error lists the valid ones."""
+    try:
+        return kind(value)
+    except ValueError:
+        raise ConfigError(f"{key}={value!r}: must be one of {', '.join(kind)}") from None
+
+
+def _check_positive(config: AlgoConfig, keys: tuple[str, ...]) -> None:
+    for key in keys:
+        if getattr(config, key) <= 0:
+            raise ConfigError(f"{key}={getattr(config, key)}: must be positive")
+
+
 @dataclass
-class Config:
-    map: str = "toy/rendezvous"
-    algo: str = "rode"
-    ablation: str = "none"
-    seed: int = 0
-    steps: int = 2_050_000
-    num_envs: int = 8
+class AlgoConfig:
+    algo: Algo = Algo.RODE
+    ablation: Ablation = Ablation.NONE
 
     # Networks (paper appendix A).
     hidden_dim: int = 64
@@ -70,16 +127,12 @@ class Config:
     hypernet_hidden_dim: int = 64
     agent_id_input: bool = True
     last_action_input: bool = True
-    # Fixed-size observations of the nearest N allies / enemies (skirmish maps; paper 4.3's
-    # transfer setup). 0 = SMAC's default layout, every unit in its own slot.
-    obs_allies: int = 0
-    obs_enemies: int = 0
 
     # RODE (paper section 2). n_roles = 0 picks k by silhouette.
     n_roles: int = 3
-    outlier_rule: str = OutlierRule.PAPER.value
+    outlier_rule: OutlierRule = OutlierRule.PAPER
     role_interval: int = 5
-    role_return: str = "paper"
+    role_return: RoleReturn = RoleReturn.PAPER
     clustering_start_steps: int = 50_000
     refit_interval: int = 0
     forward_model_reward_weight: float = 10.0
@@ -98,11 +151,6 @@ class Config:
     batch_size: int = 32
     buffer_size: int = 5000
     samples_per_insert: float = 32.0
-    replay_float16: bool = True
-    publish_interval: int = 4  # learner updates between weight broadcasts (distributed)
-    # torch threads for the learner; 0 = all cores. One is the safe default: on a shared or
-    # busy machine more threads oversubscribe the cores and can slow an update tenfold.
-    learner_threads: int = 1
 
     # Exploration.
     epsilon_start: float = 1.0
@@ -113,15 +161,24 @@ class Config:
     epsilon_reset_at_fit: bool = False
     epsilon_reanneal_steps: int = 70_000
 
-    # Evaluation, logging, checkpoints.
-    eval_interval: int = 10_000
-    eval_episodes: int = 32
-    log_interval: int = 10_000
-    checkpoint_interval: int = 200_000
+    def __post_init__(self) -> None:
+        """Choices given as strings (``Config(algo="qmix")``, a preset) become their enums here,
+        so every reader can rely on the enum whichever way the config was built."""
+        for key, kind in _CHOICES.items():
+            setattr(self, key, decode_choice(kind, key, getattr(self, key)))
 
     @property
     def uses_roles(self) -> bool:
-        return self.algo == "rode"
+        return self.algo == Algo.RODE
+
+    @property
+    def ablation_flags(self) -> AblationFlags:
+        return ABLATION_FLAGS[self.ablation]
+
+    @property
+    def uses_action_repr(self) -> bool:
+        """Roles and actions scored through action representations (QMIX/VDN have none)."""
+        return self.uses_roles and self.ablation_flags.action_repr
 
     def epsilon_at(self, env_steps: int) -> float:
         """Linear anneal from epsilon_start to epsilon_finish, then constant (paper app. A);
@@ -141,28 +198,10 @@ class Config:
         """Role heads allocated up front; with ``n_roles: 0`` the silhouette search's k_max."""
         return self.n_roles or AUTO_MAX_ROLES
 
-    def env_options(self) -> dict[str, int]:
-        """Options for ``make_env`` that shape the observation; {} for SMAC's default layout."""
-        return {k: getattr(self, k) for k in ENV_OPTION_KEYS if getattr(self, k)}
-
-    def validate(self) -> Config:
-        for key, choices in CHOICES.items():
-            if getattr(self, key) not in choices:
-                raise ConfigError(f"{key}={getattr(self, key)!r}: must be one of {choices}")
-        positive = (
-            "steps",
-            "num_envs",
-            "role_interval",
-            "batch_size",
-            "buffer_size",
-            "epsilon_reanneal_steps",
+    def validate(self) -> Self:
+        _check_positive(
+            self, ("role_interval", "batch_size", "buffer_size", "epsilon_reanneal_steps")
         )
-        for key in positive:
-            if getattr(self, key) <= 0:
-                raise ConfigError(f"{key}={getattr(self, key)}: must be positive")
-        for key in ENV_OPTION_KEYS:
-            if getattr(self, key) < 0:
-                raise ConfigError(f"{key}={getattr(self, key)}: must be 0 (all units) or positive")
         if self.n_roles < 0 or (self.n_roles == 1 and self.uses_roles):
             raise ConfigError(f"n_roles={self.n_roles}: must be 0 (auto) or at least 2")
         if not 0 <= self.td_lambda <= 1:
@@ -172,36 +211,85 @@ class Config:
         return self
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """Plain values (choices as their strings), as run.json and checkpoints store them."""
+        return {
+            k: v.value if isinstance(v, StrEnum) else v for k, v in dataclasses.asdict(self).items()
+        }
 
 
-_FIELDS = {f.name: f for f in fields(Config)}
+@dataclass
+class Config(AlgoConfig):
+    map: str = "toy/rendezvous"
+    seed: int = 0
+    steps: int = 2_050_000
+    num_envs: int = 8
+    # Fixed-size observations of the nearest N allies / enemies (skirmish maps; paper 4.3's
+    # transfer setup). 0 = SMAC's default layout, every unit in its own slot.
+    obs_allies: int = 0
+    obs_enemies: int = 0
+
+    # How the machine runs it; the same algorithm either way.
+    replay_float16: bool = True
+    publish_interval: int = 4  # learner updates between weight broadcasts (distributed)
+    # torch threads for the learner; 0 = all cores. One is the safe default: on a shared or
+    # busy machine more threads oversubscribe the cores and can slow an update tenfold.
+    learner_threads: int = 1
+
+    # Evaluation, logging, checkpoints.
+    eval_interval: int = 10_000
+    eval_episodes: int = 32
+    log_interval: int = 10_000
+    checkpoint_interval: int = 200_000
+
+    def env_options(self) -> dict[str, int]:
+        """Options for ``make_env`` that shape the observation; {} for SMAC's default layout."""
+        return {k: getattr(self, k) for k in OBS_OPTIONS if getattr(self, k)}
+
+    def validate(self) -> Self:
+        super().validate()
+        _check_positive(self, ("steps", "num_envs"))
+        for key in OBS_OPTIONS:
+            if getattr(self, key) < 0:
+                raise ConfigError(f"{key}={getattr(self, key)}: must be 0 (all units) or positive")
+        return self
+
+
+_TYPES: dict[str, Any] = get_type_hints(Config)
+_CHOICES: dict[str, type[StrEnum]] = {
+    key: kind
+    for key, kind in get_type_hints(AlgoConfig).items()
+    if isinstance(kind, type) and issubclass(kind, StrEnum)
+}
+# The values a file may give each field type: an int is a fine float, a bool never a number.
+_SCALARS: dict[type, tuple[type, ...]] = {
+    bool: (bool,),
+    int: (int,),
+    float: (int, float),
+    str: (str,),
+}
 
 
 def _coerce(key: str, value: Any) -> Any:
     """Turn a value from a file or the command line into the field's type."""
-    if key not in _FIELDS:
+    if key not in _TYPES:
         raise ConfigError(f"unknown config key {key!r}")
-    kind = _FIELDS[key].type
-    if isinstance(value, str) and kind != "str":
+    kind = _TYPES[key]
+    if issubclass(kind, StrEnum):
+        return decode_choice(kind, key, value)
+    if isinstance(value, str) and kind is not str:
         text = value.strip().lower()
-        if kind == "bool":
+        if kind is bool:
             if text not in ("true", "false", "1", "0", "yes", "no"):
                 raise ConfigError(f"{key}={value!r}: expected a boolean")
             return text in ("true", "1", "yes")
         try:
-            return int(text.replace("_", "")) if kind == "int" else float(text)
+            return int(text.replace("_", "")) if kind is int else float(text)
         except ValueError:
-            raise ConfigError(f"{key}={value!r}: expected {kind}") from None
-    ok = {
-        "bool": isinstance(value, bool),
-        "int": isinstance(value, int) and not isinstance(value, bool),
-        "float": isinstance(value, int | float) and not isinstance(value, bool),
-        "str": isinstance(value, str),
-    }[kind]
+            raise ConfigError(f"{key}={value!r}: expected {kind.__name__}") from None
+    ok = isinstance(value, _SCALARS[kind]) and (kind is bool or not isinstance(value, bool))
     if not ok:
-        raise ConfigError(f"{key}={value!r}: expected {kind}")
-    return float(value) if kind == "float" else value
+        raise ConfigError(f"{key}={value!r}: expected {kind.__name__}")
+    return float(value) if kind is float else value
 
 
 def apply(config: Config, overrides: dict[str, Any]) -> Config:
@@ -235,14 +323,21 @@ def read_file(path: str | Path) -> dict[str, Any]:
     return data
 
 
+def map_preset(name: str) -> dict[str, Any]:
+    """Config overrides a map asks for: the env's own numbers (the paper's k and epsilon anneal
+    per map) over, on skirmish (which names its action kinds), the released code's choices."""
+    own = registry.env_preset(name)
+    return {**AUTHORS_PRESET, **own} if registry.skirmish_map_name(name) else own
+
+
 def build_config(
     map_name: str,
-    map_preset: dict[str, Any],
+    preset: dict[str, Any],
     file: str | Path | None = None,
     sets: dict[str, Any] | None = None,
 ) -> Config:
     """Layer defaults, the map preset, the file and the overrides; validate the result."""
-    config = apply(Config(map=map_name), map_preset)
+    config = apply(Config(map=map_name), preset)
     if file is not None:
         config = apply(config, read_file(file))
     return apply(config, sets or {}).validate()

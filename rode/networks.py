@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from rode.config import Config
+from rode.config import Algo, AlgoConfig
 from rode.envs.base import EnvSpec
 from rode.mixer import QMixer, VDNMixer
 from rode.role_policy import DotRolePolicies, QRolePolicies
@@ -19,12 +19,12 @@ from rode.role_selector import DotRoleSelector, QRoleSelector, role_representati
 from rode.trajectory_encoder import FeedForwardEncoder, TrajectoryEncoder
 
 
-def uses_action_repr(config: Config) -> bool:
-    return config.uses_roles and config.ablation not in ("no_repr", "full_no_repr")
-
-
 class RodeNetworks(nn.Module):
-    def __init__(self, spec: EnvSpec, config: Config) -> None:
+    # Buffers, not parameters: the learner writes them at each fit (z_a and the role spaces).
+    action_repr: torch.Tensor
+    role_masks: torch.Tensor
+
+    def __init__(self, spec: EnvSpec, config: AlgoConfig) -> None:
         super().__init__()
         self.n_agents, self.n_actions = spec.n_agents, spec.n_actions
         self.agent_id_input, self.last_action_input = (
@@ -40,7 +40,7 @@ class RodeNetworks(nn.Module):
         self.n_roles = config.max_roles if config.uses_roles else 1
         self.uses_roles = config.uses_roles
         self.policy_encoder = TrajectoryEncoder(self.input_dim, h)
-        policies = DotRolePolicies if uses_action_repr(config) else QRolePolicies
+        policies = DotRolePolicies if config.uses_action_repr else QRolePolicies
         self.role_policies = policies(h, d, spec.n_actions, self.n_roles)
 
         def qmix() -> QMixer:
@@ -48,11 +48,11 @@ class RodeNetworks(nn.Module):
                 spec.n_agents, spec.state_dim, config.mixer_embed_dim, config.hypernet_hidden_dim
             )
 
-        self.mixer = VDNMixer() if config.algo == "vdn" else qmix()
+        self.mixer = VDNMixer() if config.algo == Algo.VDN else qmix()
         if self.uses_roles:
-            encoder = FeedForwardEncoder if config.ablation == "fc_selector" else TrajectoryEncoder
+            encoder = FeedForwardEncoder if config.ablation_flags.fc_selector else TrajectoryEncoder
             self.role_encoder = encoder(self.input_dim, h)
-            selector = DotRoleSelector if uses_action_repr(config) else QRoleSelector
+            selector = DotRoleSelector if config.uses_action_repr else QRoleSelector
             self.role_selector = selector(h, d, self.n_roles)
             self.role_mixer = qmix()
         # Phase 1 of the paper: every role has the full action space.

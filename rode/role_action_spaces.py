@@ -43,7 +43,7 @@ from scipy.optimize import linear_sum_assignment
 from sklearn.cluster import KMeans
 from sklearn.metrics import silhouette_score
 
-from rode.config import AUTO_MAX_ROLES, OUTLIER_RULES, OutlierRule
+from rode.config import AUTO_MAX_ROLES, OutlierRule, decode_choice
 from rode.envs.base import ActionKind
 
 # The authors' rule keeps growing k until this many roles survive (module docstring).
@@ -148,8 +148,8 @@ def place_on_heads(
                 for r in roles
             ]
         )
-        for i, col in zip(*linear_sum_assignment(-overlap), strict=True):
-            slots[used[col]] = int(i)
+        for role, col in zip(*linear_sum_assignment(-overlap), strict=True):
+            slots[used[col]] = int(role)
     left = [i for i in range(len(roles)) if i not in slots]
     masked = [j for j in range(len(previous)) if slots[j] is None]
     free = [*range(len(previous), len(slots)), *masked]
@@ -165,7 +165,7 @@ def fit_role_action_spaces(
     k: int,
     seed: int,
     previous: list[list[int]] | None = None,
-    outlier_rule: str = OutlierRule.PAPER,
+    outlier_rule: OutlierRule = OutlierRule.PAPER,
     action_kinds: Sequence[ActionKind] = (),
 ) -> RoleFit:
     """Cluster action representations [n_actions, d] into role action spaces, one per head.
@@ -180,8 +180,8 @@ def fit_role_action_spaces(
         raise ValueError(f"action_representations must be [n_actions>=2, d], got {z.shape}")
     if not np.isfinite(z).all():
         raise ValueError("action_representations contain NaN or infinite values")
-    if outlier_rule not in OUTLIER_RULES:
-        raise ValueError(f"outlier_rule={outlier_rule!r}: must be one of {OUTLIER_RULES}")
+    # The worker (from JSON) and scripts may pass the plain string.
+    outlier_rule = decode_choice(OutlierRule, "outlier_rule", outlier_rule)
     kinds = [ActionKind(kind) for kind in action_kinds]
     if kinds and len(kinds) != n:
         raise ValueError(f"action_kinds has {len(kinds)} entries for {n} actions")
@@ -195,6 +195,7 @@ def fit_role_action_spaces(
         raise ValueError(f"k={k} is larger than the number of actions clustered ({len(clustered)})")
     zc = z[clustered]
     requested_k, k = k, k or _choose_k(zc, seed)
+    rule: Callable[[list[list[int]]], dict[int, list[int]]]
     if outlier_rule == OutlierRule.AUTHORS:
         rule, target = partial(authors_roles, kinds=kinds), MIN_ROLES
     else:
@@ -246,7 +247,7 @@ class FitRequest:
     k: int
     seed: int
     previous: list[list[int]] | None = None
-    outlier_rule: str = OutlierRule.PAPER
+    outlier_rule: OutlierRule = OutlierRule.PAPER
     action_kinds: tuple[ActionKind, ...] = ()
 
     def run(self) -> RoleFit:

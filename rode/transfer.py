@@ -28,12 +28,14 @@ the new map are needed.
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 
 from rode.checkpoint import Checkpoint
-from rode.config import Config, apply
+from rode.config import AlgoConfig, Config, apply
 from rode.envs.base import ActionKind, EnvSpec
-from rode.networks import RodeNetworks, uses_action_repr
+from rode.networks import RodeNetworks
 
 # Parts of RodeNetworks that are rebuilt for the new map instead of copied.
 REBUILT = ("mixer", "role_mixer", "action_repr", "role_masks")
@@ -45,16 +47,16 @@ class TransferError(ValueError):
 
 def saved_spec(ckpt: Checkpoint) -> EnvSpec:
     """The env spec a checkpoint was trained on (JSON turns its tuples into lists)."""
-    saved = dict(ckpt.metadata["spec"])
-    labels = tuple(saved.get("action_labels", ()))
-    kinds = tuple(ActionKind(k) for k in saved.get("action_kinds", ()))
-    return EnvSpec(**saved | {"action_labels": labels, "action_kinds": kinds})
+    saved: dict[str, Any] = dict(ckpt.metadata["spec"])
+    saved["action_labels"] = tuple(saved.get("action_labels", ()))
+    saved["action_kinds"] = tuple(ActionKind(k) for k in saved.get("action_kinds", ()))
+    return EnvSpec(**saved)
 
 
-def check_transferable(config: Config, old: EnvSpec, new: EnvSpec) -> None:
+def check_transferable(config: AlgoConfig, old: EnvSpec, new: EnvSpec) -> None:
     """Raise TransferError listing every reason the old networks' inputs do not fit ``new``."""
     problems = []
-    if not uses_action_repr(config):
+    if not config.uses_action_repr:
         problems.append(
             f"algo={config.algo} ablation={config.ablation} has no action representations"
         )

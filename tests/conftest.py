@@ -9,8 +9,8 @@ import pytest
 
 import services.distributed  # noqa: F401  (sets RAY_AUTH_MODE before ray is imported)
 from rode.actor import Actor, run_episodes
-from rode.config import build_config
-from rode.envs.registry import make_env, map_preset
+from rode.config import build_config, map_preset
+from rode.envs.registry import make_env
 from rode.episode_buffer import Episode
 from rode.networks import RodeNetworks
 

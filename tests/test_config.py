@@ -3,12 +3,29 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
-from rode.config import Config, ConfigError, apply, build_config, parse_sets, read_file
-from rode.envs.registry import UnknownEnvError, make_env, map_preset
+from rode.config import (
+    ABLATION_FLAGS,
+    Ablation,
+    Algo,
+    AlgoConfig,
+    Config,
+    ConfigError,
+    OutlierRule,
+    RoleReturn,
+    RoleSpaces,
+    apply,
+    build_config,
+    map_preset,
+    parse_sets,
+    read_file,
+)
+from rode.envs.registry import UnknownEnvError, make_env
 
 
 def test_unknown_key_is_named() -> None:
@@ -55,6 +72,45 @@ def test_validate_rejects_bad_choices(overrides: dict[str, object]) -> None:
     key = next(iter(overrides))
     with pytest.raises(ConfigError, match=key):
         apply(Config(), overrides).validate()
+
+
+def test_choices_are_decoded_to_their_enums() -> None:
+    cfg = apply(Config(), {"algo": "qmix", "role_return": "smdp", "outlier_rule": "grow_k"})
+    assert cfg.algo is Algo.QMIX and cfg.role_return is RoleReturn.SMDP
+    assert cfg.outlier_rule is OutlierRule.GROW_K
+    # Built directly (tests, presets) the strings are decoded all the same.
+    assert Config(ablation="no_repr").ablation is Ablation.NO_REPR  # type: ignore[arg-type]
+    # run.json and checkpoints keep the plain strings, so old and new configs read alike.
+    saved = cfg.to_dict()
+    assert type(saved["algo"]) is str and saved["algo"] == "qmix"
+    assert apply(Config(), saved) == cfg
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [("algo", "RODE"), ("ablation", "no-repr"), ("outlier_rule", 3), ("role_return", None)],
+)
+def test_bad_choice_names_the_key_and_the_valid_values(key: str, value: object) -> None:
+    with pytest.raises(ConfigError, match=rf"^{key}=.*must be one of .*, "):
+        apply(Config(), {key: value})
+    with pytest.raises(ConfigError, match=key):
+        Config(**{key: value})
+
+
+def test_every_ablation_has_its_flags() -> None:
+    assert set(ABLATION_FLAGS) == set(Ablation)
+    assert Config(ablation=Ablation.FULL_NO_REPR).ablation_flags.role_spaces is RoleSpaces.FULL
+    assert not Config(ablation=Ablation.NO_REPR).uses_action_repr
+    assert not Config(algo=Algo.QMIX).uses_action_repr  # no roles, no representations
+    assert Config(ablation=Ablation.FC_SELECTOR).ablation_flags.fc_selector
+
+
+def test_the_run_config_adds_the_run_to_the_algorithm_config() -> None:
+    """Flat keys either way: a run.json config names algorithm and run fields alike."""
+    algo_keys = set(AlgoConfig().to_dict())
+    assert {"algo", "lr", "n_roles", "epsilon_anneal_steps"} <= algo_keys
+    assert not {"map", "seed", "steps", "obs_allies", "eval_interval"} & algo_keys
+    assert algo_keys < set(Config().to_dict())
 
 
 def test_precedence_preset_file_set(tmp_path: Path) -> None:
@@ -151,3 +207,9 @@ def test_skirmish_maps_start_from_the_authors_choices() -> None:
     assert paper.outlier_rule == "paper" and not paper.epsilon_reset_at_fit
     toy = build_config("toy/rendezvous", map_preset("toy/rendezvous"))  # no action kinds
     assert toy.outlier_rule == "paper" and not toy.epsilon_reset_at_fit
+
+
+def test_the_envs_know_no_learner_config() -> None:
+    """Config asks the envs for their per-map numbers, never the other way round."""
+    code = "import sys, rode.envs.registry; sys.exit('rode.config' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0

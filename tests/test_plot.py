@@ -326,8 +326,8 @@ def test_render_untrained_checkpoint_writes_gif(
 ) -> None:
     from PIL import Image
 
-    from rode.config import Config
-    from rode.envs.registry import make_env, map_preset
+    from rode.config import Config, map_preset
+    from rode.envs.registry import make_env
     from rode.learner import Learner
     from rode.reporting import run_metadata
     from services.registry import open_registry

@@ -13,8 +13,7 @@ from pathlib import Path
 import pytest
 
 from rode.checkpoint import read_metadata
-from rode.config import build_config, parse_sets
-from rode.envs.registry import map_preset
+from rode.config import build_config, map_preset, parse_sets
 
 ROOT = Path(__file__).resolve().parent.parent
 _spec = importlib.util.spec_from_file_location("reproduce", ROOT / "benchmarks" / "reproduce.py")

@@ -11,9 +11,9 @@ import pytest
 import torch
 
 from rode.checkpoint import Checkpoint, write_checkpoint
-from rode.config import Config
+from rode.config import Config, map_preset
 from rode.envs.base import EnvSpec
-from rode.envs.registry import make_env, map_preset
+from rode.envs.registry import make_env
 from rode.networks import RodeNetworks
 from rode.reporting import run_metadata
 from rode.transfer import REBUILT, TransferError, check_transferable, transfer_networks

@@ -1,5 +1,8 @@
 """One place that turns an environment name into a ``BatchedEnv``.
 
+``env_preset`` says what each map asks of the learner, by config key; the envs know no learner
+config beyond those names (``rode.config.map_preset`` layers them).
+
 Names: a built-in skirmish map (``3m``, ``corridor``, or ``skirmish/3m-v0``), a built-in toy task
 (``toy/...``), or a PettingZoo module path such as ``mpe2/simple_spread_v4``.
 """
@@ -9,8 +12,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from rode.config import AUTHORS_PRESET, ENV_OPTION_KEYS
-from rode.envs.base import BatchedEnv
+from rode.envs.base import BatchedEnv, EnvSpec
 
 
 class UnknownEnvError(ValueError):
@@ -27,16 +29,14 @@ def skirmish_map_name(name: str) -> str | None:
 
 def make_env(name: str, num_envs: int, seed: int, **options: Any) -> BatchedEnv:
     """Build ``num_envs`` environments of ``name``, seeded from ``seed``."""
-    from rode.envs import toy
+    from rode.envs import skirmish, toy
 
     map_name = skirmish_map_name(name)
     if map_name is not None:
-        from rode.envs import skirmish
-
         return skirmish.make_batched(map_name, num_envs, seed, **options)
     if name not in toy.TASKS and "/" not in name:
         raise UnknownEnvError(f"unknown map {name!r}; valid names: {', '.join(known_names())}")
-    for key in ENV_OPTION_KEYS:
+    for key in skirmish.OBS_OPTIONS:
         if key in options:
             raise UnknownEnvError(f"{key} applies to skirmish maps only, not to {name!r}")
     if name in toy.TASKS:
@@ -53,6 +53,16 @@ def make_env(name: str, num_envs: int, seed: int, **options: Any) -> BatchedEnv:
     return PettingZooBatchedEnv(module.parallel_env, num_envs, seed, name=name, **options)
 
 
+def env_spec(name: str, **options: Any) -> EnvSpec:
+    """The spec of ``name`` (network sizes, action labels and kinds), from one throwaway env:
+    the spec is what the env computes from its map and options, so no second copy can drift."""
+    env = make_env(name, 1, 0, **options)
+    try:
+        return env.spec
+    finally:
+        env.close()
+
+
 def known_names() -> list[str]:
     """Every built-in name, for error messages and ``rode maps``."""
     from rode.envs import skirmish, toy
@@ -60,9 +70,9 @@ def known_names() -> list[str]:
     return [*skirmish.MAPS, *toy.TASKS, "<pettingzoo module, e.g. mpe2/simple_spread_v4>"]
 
 
-def map_preset(name: str) -> dict[str, Any]:
-    """Config overrides a map asks for: the paper's k and epsilon anneal per map, and on
-    skirmish (which names its action kinds) the released code's choices, ``AUTHORS_PRESET``."""
+def env_preset(name: str) -> dict[str, Any]:
+    """The settings a map asks of the learner, by config key: per skirmish map the paper's k
+    and epsilon anneal, per toy task a schedule short enough for seconds of training."""
     from rode.envs import toy
 
     if name in toy.TASKS:
@@ -71,5 +81,5 @@ def map_preset(name: str) -> dict[str, Any]:
     if map_name is not None:
         from rode.envs import skirmish
 
-        return {**AUTHORS_PRESET, **skirmish.map_preset(map_name)}
+        return skirmish.map_preset(map_name)
     return {}

@@ -21,7 +21,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
 
-from rode.config import OUTLIER_RULES, OutlierRule
+from rode.config import OutlierRule
 from rode.envs.base import ActionKind
 from rode.role_action_spaces import FitRequest
 from services.clustering.proto import SERVICE_NAME, pb2, pb2_grpc
@@ -117,9 +117,11 @@ def validate_request(request: Any) -> FitRequest:
                     f"previous[{i}].actions[{j}]: action {a} is out of range for {m.rows} actions"
                 )
         previous.append(sorted(set(space.actions)))
-    rule = request.outlier_rule or OutlierRule.PAPER
-    if rule not in OUTLIER_RULES:
-        raise ValueError(f"outlier_rule: {rule!r} is not one of {', '.join(OUTLIER_RULES)}")
+    try:
+        rule = OutlierRule(request.outlier_rule or OutlierRule.PAPER)
+    except ValueError:
+        valid = ", ".join(OutlierRule)
+        raise ValueError(f"outlier_rule: {request.outlier_rule!r} is not one of {valid}") from None
     kinds = list(request.action_kinds)
     if kinds and len(kinds) != m.rows:
         raise ValueError(f"action_kinds: {len(kinds)} kinds for {m.rows} actions")
@@ -178,10 +180,10 @@ def _wrap_unary(behavior: Callable[..., Any], record: Callable[[str], None]) -> 
         try:
             response = behavior(request, context)
         except BaseException:
-            code = context.code()
+            code = context.code()  # type: ignore[attr-defined]  # grpcio has it; its stubs do not
             record(code.name if code is not None else "UNKNOWN")
             raise
-        code = context.code()
+        code = context.code()  # type: ignore[attr-defined]  # as above
         record(code.name if code is not None else "OK")
         return response
 
@@ -279,7 +281,7 @@ class ClusteringServer:
         )
         bind = f"{config.host}:{config.port}"
         try:
-            if config.tls_cert:
+            if config.tls_cert and config.tls_key:  # both or neither (checked above)
                 with open(config.tls_key, "rb") as k, open(config.tls_cert, "rb") as c:
                     creds = grpc.ssl_server_credentials([(k.read(), c.read())])
                 port = self._server.add_secure_port(bind, creds)

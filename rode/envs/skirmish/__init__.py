@@ -2,7 +2,8 @@
 
 ``make_batched`` gives the ``BatchedEnv`` actors use; ``parallel_env`` a PettingZoo
 ``ParallelEnv`` (registered as ``skirmish/<map>-v0``); ``MAPS``/``map_table``/``map_preset``
-describe the maps; ``render_episode`` draws an episode.
+describe the maps; ``OBS_OPTIONS`` names the options that fix the observation size;
+``render_episode`` draws an episode.
 """
 
 from __future__ import annotations
@@ -13,6 +14,9 @@ from rode.envs.skirmish.batched import SkirmishBatchedEnv, make_batched
 from rode.envs.skirmish.maps import MAPS, MapDef, get_map, map_preset, map_table
 
 ENV_IDS: dict[str, str] = {f"skirmish/{name}-v0": name for name in MAPS}
+# The options that fix how many allies / enemies an observation shows (the transfer setup);
+# training configs carry them under the same names.
+OBS_OPTIONS = ("obs_allies", "obs_enemies")
 
 
 def parallel_env(map_name: str, **options: Any) -> Any:
@@ -46,6 +50,7 @@ def register_pettingzoo() -> None:
 __all__ = [
     "ENV_IDS",
     "MAPS",
+    "OBS_OPTIONS",
     "MapDef",
     "SkirmishBatchedEnv",
     "get_map",
