@@ -2,8 +2,9 @@
 
 ``rode bench learner --lengths`` times synthetic batches; this plays a checkpoint's policy
 (epsilon 0.05, as in training) for ``--episodes`` episodes, samples 32-episode batches from them
-the way the replay does, and times ``Learner.update`` on the same batches with
-``Learner.skip_padding`` on and off, alternating so both see the same machine load.
+the way the replay does, and times ``Learner.update`` on the same batches packed (the default
+``PackedUnroll``) and padded to the batch's longest (``PaddedUnroll``, the authors' way),
+alternating so both see the same machine load.
 
     .venv/bin/python benchmarks/padding.py RUN_DIR/resume
 """
@@ -25,6 +26,7 @@ from rode.config import Config, apply
 from rode.envs.registry import make_env
 from rode.episode_buffer import Batch, EpisodeBuffer
 from rode.learner import Learner
+from rode.packing import PaddedUnroll
 
 RESULTS = Path(__file__).resolve().parent / "results" / "learner"
 
@@ -33,10 +35,10 @@ def _learners(path: str) -> tuple[Learner, Learner, Config, Any]:
     ckpt = read_checkpoint(path)
     config = apply(Config(), ckpt.metadata["config"])
     env = make_env(config.map, config.num_envs, seed=7, **config.env_options())
-    skipping, padded = Learner(env.spec, config), Learner(env.spec, config)
+    skipping = Learner(env.spec, config)
+    padded = Learner(env.spec, config, unroll=PaddedUnroll())
     for learner in (skipping, padded):
         learner.restore(ckpt)
-    padded.skip_padding = False
     return skipping, padded, config, env
 
 

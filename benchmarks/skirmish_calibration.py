@@ -91,7 +91,7 @@ def calibration_markdown(rows: list[dict]) -> str:
 
 
 def bench(batch: int, steps: int, seed: int, maps: list[str]) -> list[dict]:
-    from services.bench_env import bench_env
+    from services.bench.env import bench_env
 
     rows = []
     for name in maps:

@@ -2,7 +2,7 @@
 
 Each episode keeps its own length (no padding to the episode limit in memory); a sampled
 batch is padded only to its own longest episode (and the learner skips even that padding:
-``rode.learner.length_groups``).
+``rode.packing.length_groups``).
 Stored episodes are packed (``PackedEpisode``): float16 features, bit-packed masks, and no
 bytes for all-zero observation rows (dead agents), so 5,000 long 27-agent episodes fit in RAM.
 """
@@ -13,6 +13,7 @@ from dataclasses import dataclass, fields, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
 
@@ -158,7 +159,7 @@ def collate(episodes: list[Episode]) -> Batch:
     b = len(episodes)
     first = episodes[0]
 
-    def stack(name: str, steps: int, dtype: np.dtype) -> torch.Tensor:
+    def stack(name: str, steps: int, dtype: npt.DTypeLike) -> torch.Tensor:
         sample = getattr(first, name)
         out = np.zeros((b, steps, *sample.shape[1:]), dtype=dtype)
         for i, e in enumerate(episodes):

@@ -13,8 +13,9 @@ from __future__ import annotations
 import torch
 
 from rode.episode_buffer import Episode, collate
-from rode.learner import masked_mean, unroll
+from rode.learner import masked_mean
 from rode.networks import RodeNetworks, one_hot_last_actions
+from rode.packing import unroll
 
 
 def returns_to_go(reward: torch.Tensor, gamma: float) -> torch.Tensor:

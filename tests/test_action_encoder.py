@@ -10,8 +10,8 @@ from sklearn.metrics import adjusted_rand_score
 
 from rode.action_encoder import ActionEncoder
 from rode.actor import Actor, run_episodes
-from rode.config import Config
-from rode.envs.registry import make_env, map_preset
+from rode.config import Config, map_preset
+from rode.envs.registry import make_env
 from rode.envs.toy import MOVES
 from rode.episode_buffer import EpisodeBuffer
 from rode.learner import Learner
@@ -28,7 +28,7 @@ def test_forward_model_representations_cluster_by_effect() -> None:
     buffer = EpisodeBuffer(200, seed=0)
     for ep in run_episodes(Actor(env, learner.networks, 5, seed=0), 64, epsilon=1.0):
         buffer.add(ep)
-    losses = [learner._train_forward_model(buffer.sample(16)) for _ in range(300)]
+    losses = [learner.train_forward_model(buffer.sample(16)) for _ in range(300)]
     assert np.mean(losses[-20:]) < 0.5 * np.mean(losses[:20])
     z = learner.networks.action_repr.numpy()  # what the policies and the clustering read
     labels = KMeans(n_clusters=3, n_init=10, random_state=0).fit_predict(z)
@@ -76,7 +76,7 @@ def test_reward_weight_lambda_e_scales_the_reward_term() -> None:
     for weight in (0.0, 1.0, 10.0):
         torch.manual_seed(3)  # the same initial forward model for every weight
         config = Config(**map_preset(NAME), map=NAME, forward_model_reward_weight=weight)
-        losses[weight] = Learner(env.spec, config.validate())._train_forward_model(batch)
+        losses[weight] = Learner(env.spec, config.validate()).train_forward_model(batch)
     slope = losses[1.0] - losses[0.0]
     assert slope > 1e-4
     assert losses[10.0] - losses[0.0] == pytest.approx(10 * slope, rel=1e-4)

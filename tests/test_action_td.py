@@ -6,12 +6,13 @@ from __future__ import annotations
 import pytest
 import torch
 
-from rode.config import Config
-from rode.envs.registry import make_env, map_preset
+from rode.config import Config, map_preset
+from rode.envs.registry import make_env
 from rode.episode_buffer import Batch
-from rode.learner import Hidden, Learner, lambda_returns
+from rode.learner import Hidden, Learner, action_td_loss, lambda_returns
+from rode.packing import PackedUnroll, PaddedUnroll, Unroll
 from rode.value_estimates import returns_to_go
-from services.bench_learner import synthetic_batch
+from services.bench.learner import synthetic_batch
 
 
 def _next_role(learner: Learner, b: Batch, h: Hidden, i: int, s: int) -> torch.Tensor:
@@ -53,17 +54,18 @@ def _step_by_step(learner: Learner, b: Batch, h: Hidden, h_tgt: Hidden) -> torch
     return torch.stack(errors).mean()
 
 
-@pytest.mark.parametrize(("td_lambda", "skip_padding"), [(0.0, True), (0.6, True), (0.6, False)])
+@pytest.mark.parametrize(
+    ("td_lambda", "unroll"), [(0.0, PackedUnroll()), (0.6, PackedUnroll()), (0.6, PaddedUnroll())]
+)
 def test_action_td_on_filled_steps_equals_the_per_step_loop(
-    td_lambda: float, skip_padding: bool
+    td_lambda: float, unroll: Unroll
 ) -> None:
     name = "toy/rendezvous"
     config = Config(**map_preset(name), map=name, td_lambda=td_lambda).validate()
     spec = make_env(name, 1, seed=0).spec
     torch.manual_seed(5)
-    learner = Learner(spec, config)
-    learner.skip_padding = skip_padding
-    learner._set_role_masks([[0, 3, 6], [1, 4, 7], [2, 5, 8]])
+    learner = Learner(spec, config, unroll=unroll)
+    learner.set_role_action_spaces([[0, 3, 6], [1, 4, 7], [2, 5, 8]])
     learner.target.load_state_dict(learner.networks.state_dict())
     for p in learner.target.parameters():
         p.data.add_(0.1 * torch.randn_like(p))  # a target that differs from the online nets
@@ -78,10 +80,17 @@ def test_action_td_on_filled_steps_equals_the_per_step_loop(
         return Hidden(*(torch.randn(4, 10, spec.n_agents, config.hidden_dim) for _ in "pr"))
 
     h, h_tgt = hidden(), hidden()
-    p = learner.packing(b)
+    p = unroll.packing(b)
     with torch.no_grad():
-        td, _ = learner._action_td(
-            b, p, Hidden(h.policy[p.keep], h.role[p.keep]), Hidden(h_tgt.policy[p.keep], None)
+        td, _ = action_td_loss(
+            learner.networks,
+            learner.target,
+            b,
+            p,
+            Hidden(h.policy[p.keep], h.role[p.keep]),
+            Hidden(h_tgt.policy[p.keep], None),
+            config,
+            unroll,
         )
         expected = _step_by_step(learner, b, h, h_tgt)
     assert abs(td.item() - expected.item()) < 1e-5 * max(1.0, expected.item())

@@ -12,7 +12,8 @@ import rode.learner as learner_mod
 from rode.config import Config
 from rode.envs.base import EnvSpec
 from rode.episode_buffer import Episode, collate
-from rode.learner import Hidden, Learner, block_sums, gather_time
+from rode.learner import Hidden, Learner, action_td_loss, block_sums, role_td_loss
+from rode.packing import gather_time
 
 SPEC = EnvSpec("tiny", n_agents=1, obs_dim=1, state_dim=1, n_actions=2, episode_limit=5)
 GAMMA, C = 0.5, 2
@@ -66,7 +67,7 @@ class _SumMixer(nn.Module):
 def _role_td_targets(
     role_return: str, terminated: bool, monkeypatch: pytest.MonkeyPatch
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Run ``Learner._role_td`` with known role values and return (targets, valid mask).
+    """Run ``role_td_loss`` with known role values and return (targets, valid mask).
 
     Hidden state at time t is t; the online selector values the roles [0, 1] (it prefers
     role 1), the target selector [100, t]. Double Q therefore bootstraps from the target's
@@ -77,7 +78,7 @@ def _role_td_targets(
         algo="rode", n_roles=2, role_interval=C, gamma=GAMMA, role_return=role_return
     ).validate()
     learner = Learner(SPEC, config)
-    learner._set_role_masks([[0], [1]])
+    learner.set_role_action_spaces([[0], [1]])
     # Episode 1: 5 steps; action 1 (role 1's only action) unavailable at t = 4.
     # Episode 2: 3 steps, always terminated, padded to 5.
     batch = collate(
@@ -105,9 +106,9 @@ def _role_td_targets(
         return real(x, mask)
 
     monkeypatch.setattr(learner_mod, "masked_mean", capture)
-    p = learner.packing(batch)
-    hidden = Hidden(policy=h[p.keep], role=h[p.keep])
-    learner._role_td(batch, p, hidden, hidden)
+    p = learner.unroll.packing(batch)
+    rows = h[p.keep]
+    role_td_loss(net, tgt, batch, p, rows, rows, config)
     ((squared, valid),) = seen
     return squared.sqrt(), valid
 
@@ -144,19 +145,21 @@ def test_action_target_max_is_over_the_next_roles_space(monkeypatch: pytest.Monk
     t + 1 may only bootstrap from action 0 (10), one in role 1 from action 1 (20)."""
     config = Config(algo="rode", n_roles=2, role_interval=5, gamma=0.5).validate()
     learner = Learner(SPEC, config)
-    learner._set_role_masks([[0], [1]])
+    learner.set_role_action_spaces([[0], [1]])
     batch = collate([_episode([1.0, 1.0], False, {}), _episode([1.0, 1.0], False, {})])
     batch.roles[1] = 1  # episode 1 holds role 1 throughout
     net, tgt = learner.networks, learner.target
     monkeypatch.setattr(net, "action_values", lambda h, roles: h[..., :2] * 0 + ONLINE_Q)
     monkeypatch.setattr(tgt, "action_values", lambda h, roles: h[..., :2] * 0 + TARGET_Q)
     net.mixer = tgt.mixer = _SumMixer(1.0)
-    p = learner.packing(batch)
+    p = learner.unroll.packing(batch)
     rows = torch.zeros(int(p.keep.sum()), 1, config.hidden_dim)
     seen: list[torch.Tensor] = []
     real = learner_mod.masked_mean
     monkeypatch.setattr(learner_mod, "masked_mean", lambda x, m: seen.append(x) or real(x, m))
-    learner._action_td(batch, p, Hidden(rows, rows), Hidden(rows, rows))
+    action_td_loss(
+        net, tgt, batch, p, Hidden(rows, rows), Hidden(rows, rows), config, learner.unroll
+    )
     y = seen[0].sqrt()  # Q_tot of the taken action is 0, so each squared error is y^2
     assert y.tolist() == pytest.approx([1 + 0.5 * 10] * 2 + [1 + 0.5 * 20] * 2)
 
@@ -170,7 +173,7 @@ def test_dead_agents_roles_do_not_enter_the_role_td() -> None:
     spec = EnvSpec("pair", n_agents=2, obs_dim=1, state_dim=1, n_actions=2, episode_limit=6)
     torch.manual_seed(0)
     learner = Learner(spec, Config(algo="rode", n_roles=2, role_interval=C).validate())
-    learner._set_role_masks([[0, 1], [1]])
+    learner.set_role_action_spaces([[0, 1], [1]])
     t = 6
     episode = Episode(
         obs=np.zeros((t + 1, 2, 1), np.float32),
@@ -184,12 +187,13 @@ def test_dead_agents_roles_do_not_enter_the_role_td() -> None:
         battle_won=False,
     )
     batch = collate([episode])
-    p = learner.packing(batch)
+    p = learner.unroll.packing(batch)
     h = torch.randn(t + 1, 2, learner.config.hidden_dim)
 
     def loss(hidden: torch.Tensor) -> float:
         with torch.no_grad():
-            return learner._role_td(batch, p, Hidden(hidden, hidden), Hidden(hidden, hidden)).item()
+            nets, target = learner.networks, learner.target
+            return role_td_loss(nets, target, batch, p, hidden, hidden, learner.config).item()
 
     base = loss(h)
     other = h.clone()

@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from rode.actor import Actor
-from rode.config import Config
+from rode.config import Config, map_preset
 from rode.envs.base import EnvSpec, StepBatch, first_step
-from rode.envs.registry import make_env, map_preset
+from rode.envs.registry import make_env
 from rode.episode_buffer import Episode
 from rode.learner import Learner
 
@@ -150,7 +150,7 @@ def test_mask_alone_when_role_and_mask_are_disjoint(epsilon: float) -> None:
 def test_allowed_actions_and_roles_directly() -> None:
     spec = EnvSpec("tiny", 1, 2, 2, 4, 5)
     learner = Learner(spec, Config(algo="rode", n_roles=3).validate())
-    learner._set_role_masks([[0, 1], [2, 3]])
+    learner.set_role_action_spaces([[0, 1], [2, 3]])
     net = learner.networks
     avail = torch.tensor([[[True, False, True, False]], [[False, False, True, True]]])
     roles = torch.tensor([[1], [0]])

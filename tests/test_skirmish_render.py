@@ -10,7 +10,7 @@ from PIL import Image
 from rode.envs.skirmish import make_batched, render_episode
 from rode.envs.skirmish.policies import focus_fire
 from rode.envs.skirmish.render import draw_frame, snapshot
-from services.bench_env import bench_env
+from services.bench.env import bench_env
 
 
 def test_render_episode_png_and_gif(tmp_path: Path) -> None:

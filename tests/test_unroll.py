@@ -10,11 +10,20 @@ import pytest
 import torch
 
 from rode.actor import Actor
-from rode.config import Config
-from rode.envs.registry import make_env, map_preset
+from rode.config import Config, map_preset
+from rode.envs.registry import make_env
 from rode.episode_buffer import collate
-from rode.learner import Learner, length_groups, pack, unroll, unroll_packed
-from rode.networks import one_hot_last_actions
+from rode.learner import Learner
+from rode.networks import RodeNetworks, one_hot_last_actions
+from rode.packing import (
+    Packing,
+    PaddedUnroll,
+    SequenceEncoder,
+    length_groups,
+    pack,
+    unroll,
+    unroll_packed,
+)
 from rode.trajectory_encoder import FeedForwardEncoder, TrajectoryEncoder
 
 
@@ -58,7 +67,7 @@ def test_actor_q_values_equal_learner_q_values(algo: str, monkeypatch: pytest.Mo
     learner = Learner(env.spec, config)
     net = learner.networks
     if algo == "rode":
-        learner._set_role_masks([[0, 3, 6], [1, 4, 7], [2, 5, 8]])
+        learner.set_role_action_spaces([[0, 3, 6], [1, 4, 7], [2, 5, 8]])
     acted: list[torch.Tensor] = []
     role_q: list[torch.Tensor] = []
     action_values, role_values = net.action_values, net.role_values
@@ -150,22 +159,47 @@ def test_packed_unroll_equals_one_unroll_where_episodes_have_steps() -> None:
 
 def test_learner_update_is_the_same_with_and_without_padding() -> None:
     """Skipping the padding leaves the losses and the weights after a step as they were."""
-    from services.bench_learner import synthetic_batch
+    from services.bench.learner import synthetic_batch
 
     name = "toy/rendezvous"
     config = Config(**map_preset(name), map=name).validate()
     spec = make_env(name, 1, seed=0).spec
     torch.manual_seed(4)
-    grouped, padded = Learner(spec, config), Learner(spec, config)
-    padded.skip_padding = False
+    grouped, padded = Learner(spec, config), Learner(spec, config, unroll=PaddedUnroll())
     padded.networks.load_state_dict(grouped.networks.state_dict())
     padded.target.load_state_dict(grouped.target.state_dict())
     for learner in (grouped, padded):
-        learner._set_role_masks([[0, 3, 6], [1, 4, 7], [2, 5, 8]])
-        learner.role_space_version = 1
+        learner.apply_role_fit([[0, 3, 6], [1, 4, 7], [2, 5, 8]], env_steps=0)
     b = synthetic_batch(spec, config, batch=6, t=20, seed=0, lengths=[3, 20, 8])
     metrics = [learner.update(b) for learner in (grouped, padded)]
     for key in ("td_loss", "role_td_loss", "grad_norm"):
         assert metrics[0][key] == pytest.approx(metrics[1][key], rel=1e-5)
     for p, q in zip(grouped.networks.parameters(), padded.networks.parameters(), strict=True):
         assert torch.allclose(p, q, atol=1e-6)
+
+
+def test_the_learner_runs_its_networks_through_the_unroll_it_is_given() -> None:
+    """The benchmark's baselines are strategies: every encoder pass and every Q-value the
+    update reads go through the ``unroll`` handed to the learner."""
+    from services.bench.learner import synthetic_batch
+
+    calls: list[str] = []
+
+    class Counting(PaddedUnroll):
+        def encode(self, encoder: SequenceEncoder, x: torch.Tensor, p: Packing) -> torch.Tensor:
+            calls.append("encode")
+            return super().encode(encoder, x, p)
+
+        def action_values(
+            self, nets: RodeNetworks, h: torch.Tensor, roles: torch.Tensor
+        ) -> torch.Tensor:
+            calls.append("action_values")
+            return super().action_values(nets, h, roles)
+
+    name = "toy/rendezvous"
+    config = Config(**map_preset(name), map=name).validate()
+    spec = make_env(name, 1, seed=0).spec
+    learner = Learner(spec, config, unroll=Counting())
+    learner.td_losses(synthetic_batch(spec, config, batch=2, t=6, seed=0))
+    # both encoders, online and target; Q of the taken, the online next and the target next
+    assert sorted(calls) == ["action_values"] * 3 + ["encode"] * 4

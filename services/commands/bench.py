@@ -7,9 +7,9 @@ import json
 
 import torch
 
-from rode.config import ConfigError, build_config, parse_sets
+from rode.config import Algo, ConfigError, build_config, map_preset, parse_sets
 from rode.envs.base import EnvSpec
-from rode.envs.registry import UnknownEnvError, make_env, map_preset
+from rode.envs.registry import UnknownEnvError, make_env
 from services.errors import UsageError
 
 # Batched envs per actor for the bench: the smallest B that clears 5,000 env steps/s on 3s5z
@@ -56,7 +56,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     actor.add_argument("--envs", type=int, default=DEFAULT_ACTOR_ENVS, help="batched envs (B)")
     actor.add_argument("--steps", type=int, default=200, help="actor steps (each steps B envs)")
     actor.add_argument("--epsilon", type=float, default=0.05)
-    actor.add_argument("--algo", default="rode", choices=("rode", "qmix", "vdn"))
+    actor.add_argument("--algo", default="rode", choices=tuple(Algo))
     actor.add_argument("--seed", type=int, default=0)
     actor.add_argument("--json", action="store_true", help="(always JSON; accepted for symmetry)")
     actor.set_defaults(func=run_actor)
@@ -75,7 +75,7 @@ def _lengths(text: str | None, t: int) -> list[int] | None:
 
 
 def run_learner(args: argparse.Namespace) -> int:
-    from services.bench_learner import bench_learner
+    from services.bench.learner import bench_learner
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -101,7 +101,7 @@ def run_learner(args: argparse.Namespace) -> int:
 
 
 def run_env(args: argparse.Namespace) -> int:
-    from services.bench_env import bench_env
+    from services.bench.env import bench_env
 
     try:
         result = bench_env(args.map, args.batch, args.steps, args.seed)
@@ -112,7 +112,7 @@ def run_env(args: argparse.Namespace) -> int:
 
 
 def run_actor(args: argparse.Namespace) -> int:
-    from services.bench_actor import bench_actor
+    from services.bench.actor import bench_actor
 
     try:
         result = bench_actor(args.map, args.envs, args.steps, args.seed, args.epsilon, args.algo)

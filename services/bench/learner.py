@@ -1,19 +1,19 @@
 """``rode bench learner``: one full RODE learner update, fused versus a per-timestep loop.
 
-The loop variant is the same update written the way the authors' code runs it: both GRU
-encoders (and their targets) stepped one timestep at a time with GRUCell math over the whole
-batch-longest sequence, and every role head evaluated at every step before the stored role is
-picked. The padded variant is ours over the batch padded to its longest episode
-(``Learner.skip_padding`` off), so ``--lengths`` with a mix of short and long episodes shows
-what skipping the padding saves; the loop variant pads the same way. All variants
-compute the same loss on the same batch (checked in the output), so the timing ratios are
-like-for-like figures.
+The loop variant is the same update run the way the authors' code runs it (``LoopUnroll``):
+both GRU encoders (and their targets) stepped one timestep at a time with GRUCell math over the
+whole batch-longest sequence, and every role head evaluated at every step before the stored
+role is picked. The padded variant is ours over the batch padded to its longest episode
+(``PaddedUnroll``), so ``--lengths`` with a mix of short and long episodes shows what skipping
+the padding saves; the loop variant pads the same way. All three are ``Learner``s that differ
+only in the ``unroll`` they are given, so they compute the same loss on the same batch (checked
+in the output) and the timing ratios are like-for-like figures.
 """
 
 from __future__ import annotations
 
 import time
-from functools import partial
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -23,41 +23,36 @@ from torch.utils.flop_counter import FlopCounterMode
 from rode.config import Config
 from rode.envs.base import EnvSpec
 from rode.episode_buffer import Batch
-from rode.learner import Learner, Packing
+from rode.learner import Learner
 from rode.networks import RodeNetworks
+from rode.packing import Packing, PaddedUnroll, SequenceEncoder
 
 
-def _all_heads_then_pick(nets: RodeNetworks, h: torch.Tensor, roles: torch.Tensor) -> torch.Tensor:
-    """Q over all actions under every role head [..., K, A], then the stored role's row."""
-    per_role = torch.stack(
-        [
-            nets.role_policies(h, torch.full_like(roles, j), nets.action_repr)
-            for j in range(nets.n_roles)
-        ],
-        dim=-2,
-    )
-    index = roles[..., None, None].expand(*roles.shape, 1, per_role.shape[-1])
-    return per_role.gather(-2, index).squeeze(-2)
+class LoopUnroll(PaddedUnroll):
+    """The authors' style: a Python loop over timesteps, and all role heads computed."""
 
-
-class LoopLearner(Learner):
-    """The authors' style: a Python loop over timesteps, all role heads computed."""
-
-    skip_padding = False
-
-    def __init__(self, spec: EnvSpec, config: Config) -> None:
-        super().__init__(spec, config)
-        for nets in (self.networks, self.target):
-            nets.action_values = partial(_all_heads_then_pick, nets)
-
-    def _encode(self, encoder: torch.nn.Module, x: torch.Tensor, p: Packing) -> torch.Tensor:
+    def encode(self, encoder: SequenceEncoder, x: torch.Tensor, p: Packing) -> torch.Tensor:
         b, t, n, _ = x.shape
-        h = torch.zeros(b * n, encoder.hidden_dim)
+        h = torch.zeros(b * n, encoder.hidden_dim, device=x.device)
         out = []
         for step in range(t):
             h = encoder.step(x[:, step].reshape(b * n, -1), h)
             out.append(h.view(b, n, -1))
         return torch.stack(out, dim=1)[p.keep]
+
+    def action_values(
+        self, nets: RodeNetworks, h: torch.Tensor, roles: torch.Tensor
+    ) -> torch.Tensor:
+        """Q over all actions under every role head [..., K, A], then the stored role's row."""
+        per_role = torch.stack(
+            [
+                nets.role_policies(h, torch.full_like(roles, j), nets.action_repr)
+                for j in range(nets.n_roles)
+            ],
+            dim=-2,
+        )
+        index = roles[..., None, None].expand(*roles.shape, 1, per_role.shape[-1])
+        return per_role.gather(-2, index).squeeze(-2)
 
 
 def synthetic_batch(
@@ -90,11 +85,11 @@ def _phase_two(learner: Learner, spec: EnvSpec, config: Config) -> None:
     rng = np.random.default_rng(0)
     labels = rng.integers(0, config.max_roles, spec.n_actions)
     labels[: config.max_roles] = np.arange(config.max_roles)
-    learner._set_role_masks([np.flatnonzero(labels == j).tolist() for j in range(config.max_roles)])
-    learner.role_space_version = 1
+    spaces = [np.flatnonzero(labels == j).tolist() for j in range(config.max_roles)]
+    learner.apply_role_fit(spaces, env_steps=config.clustering_start_steps)
 
 
-def _time(fn: Any, repeats: int) -> float:
+def _time(fn: Callable[[], Any], repeats: int) -> float:
     fn()
     start = time.perf_counter()
     for _ in range(repeats):
@@ -115,10 +110,11 @@ def bench_learner(
     t: int,
     repeats: int,
     lengths: list[int] | None = None,
-) -> dict:
+) -> dict[str, Any]:
     torch.manual_seed(0)
-    fused, padded, loop = Learner(spec, config), Learner(spec, config), LoopLearner(spec, config)
-    padded.skip_padding = False
+    fused = Learner(spec, config)
+    padded = Learner(spec, config, unroll=PaddedUnroll())
+    loop = Learner(spec, config, unroll=LoopUnroll())
     for learner in (padded, loop):
         learner.networks.load_state_dict(fused.networks.state_dict())
         learner.target.load_state_dict(fused.target.state_dict())

@@ -53,8 +53,8 @@ def _run(
     import torch
 
     from rode.actor import Actor
-    from rode.config import build_config
-    from rode.envs.registry import make_env, map_preset
+    from rode.config import build_config, map_preset
+    from rode.envs.registry import make_env
     from rode.networks import RodeNetworks
 
     torch.manual_seed(seed)

@@ -1,0 +1,1 @@
+"""The ``rode bench`` measurements: one env, one rollout actor, one learner update."""
