@@ -1,8 +1,9 @@
 """End-to-end env steps/s of distributed training, and where the time goes.
 
-For every (map, samples-per-insert, actors) cell this runs the real ``DistributedTrainer`` on
-one local Ray (started once) for a fixed wall-clock budget, with thin timing subclasses of the
-replay learner and rollout worker swapped in, so the figures come from the code ``rode train``
+For every (map, samples-per-insert, actors) cell this runs the real distributed wiring
+(``TrainingLoop`` over ``RayLearner``) on one local Ray (started once) for a fixed wall-clock
+budget, with thin timing subclasses of the replay learner and rollout worker passed in, so the
+figures come from the code ``rode train``
 runs: inserted env steps/s, learner updates/s, per-update sample/update/publish ms, how busy the
 learner was, and how much of a rollout worker's time went to stepping vs. waiting on ``insert``
 (the rate limiter's back-pressure) and weight pulls.
@@ -30,10 +31,10 @@ import ray
 from results_io import save_result
 
 from rode.checkpoint import Checkpoint
-from rode.config import build_config
-from rode.envs.registry import map_preset
-from services.distributed import driver
-from services.distributed.driver import DistributedOptions, DistributedTrainer, connect_ray
+from rode.config import Config, build_config, map_preset
+from rode.envs.registry import env_spec
+from rode.training_loop import LearnerStats, TrainingLoop
+from services.distributed.driver import DistributedOptions, RayLearner, connect_ray
 from services.distributed.replay_learner import ReplayLearner
 from services.distributed.rollout import RolloutWorker
 
@@ -96,34 +97,34 @@ class TimedRolloutWorker(RolloutWorker):
         return dict(self.bench)
 
 
-class BenchTrainer(DistributedTrainer):
-    """Stops after ``seconds`` of wall time (by shrinking the step budget) and keeps a trace
-    of (time, inserted env steps, learner updates) from the driver's stats polls."""
+class BenchLearner(RayLearner):
+    """Stops after ``seconds`` of wall time (by shrinking the step budget), keeps a trace of
+    (time, inserted env steps, learner updates) from the stats polls, and collects the actors'
+    timings before they are stopped."""
 
-    def __init__(self, *args: Any, seconds: float, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
+    def __init__(self, config: Config, options: DistributedOptions, seconds: float) -> None:
+        super().__init__(config, options, TimedReplayLearner, TimedRolloutWorker)
         self.seconds = seconds
         self.deadline: float | None = None
         self.trace: list[tuple[float, int, int]] = []
         self.timings: dict[str, Any] = {}
 
-    def _learner_call(self, method: str, *args: Any, **kwargs: Any) -> Any:
-        out = super()._learner_call(method, *args, **kwargs)
-        if method == "stats":
-            now = time.perf_counter()
-            self.deadline = self.deadline or now + self.seconds
-            self.trace.append((now, out["env_steps"], out["learner_steps"]))
-            if now >= self.deadline:
-                self.config.steps = min(self.config.steps, out["env_steps"])
-        return out
+    def stats(self, new_window: bool = False) -> LearnerStats:
+        stats = super().stats(new_window)
+        now = time.perf_counter()
+        self.deadline = self.deadline or now + self.seconds
+        self.trace.append((now, stats.env_steps, stats.learner_steps))
+        if now >= self.deadline:
+            self.config.steps = min(self.config.steps, stats.env_steps)
+        return stats
 
-    def _finish(self, inflight: dict, stats: dict[str, Any], rollout: dict) -> dict[str, Any]:
-        self.timings["learner"] = self._learner_call("bench_timings")
+    def stop(self) -> None:
+        self.timings["learner"] = ray.get(self.learner.bench_timings.remote(), timeout=60)
         self.timings["workers"] = []
         for worker in self.workers.values():
             with contextlib.suppress(ray.exceptions.RayError):
                 self.timings["workers"].append(ray.get(worker.bench_timings.remote(), timeout=30))
-        return super()._finish(inflight, stats, rollout)
+        super().stop()
 
 
 def _rates(trace: list[tuple[float, int, int]]) -> dict[str, float]:
@@ -186,9 +187,10 @@ def run_cell(
     name = f"tp-{map_name}-spi{spi:g}-a{actors}"
     options = DistributedOptions(actors=actors, run=name)
     load = os.getloadavg()[0]
-    trainer = BenchTrainer(config, root / name, options, _null_sink, quiet=True, seconds=seconds)
-    final = trainer.run()
-    rates = _rates(trainer.trace)
+    bench = BenchLearner(config, options, seconds)
+    spec = env_spec(config.map, **config.env_options())
+    final = TrainingLoop(config, spec, bench, root / name, name, _null_sink, quiet=True).run()
+    rates = _rates(bench.trace)
     return {
         "map": map_name,
         "samples_per_insert": spi,
@@ -201,7 +203,7 @@ def run_cell(
         "samples_per_insert_actual": round(final["samples_per_insert"], 2),
         "policy_lag": round(final.get("policy_lag", float("nan")), 2),
         "mean_episode_len": round(final["env_steps"] / max(1, final["episodes"]), 1),
-        **_where_time_goes(trainer.timings, rates),
+        **_where_time_goes(bench.timings, rates),
     }
 
 
@@ -254,8 +256,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=50.0, help="wall time per cell")
     p.add_argument("--out", default=str(RESULTS / "throughput.json"))
     args = p.parse_args(argv)
-    driver.ReplayLearner = TimedReplayLearner  # the driver builds its actors from these
-    driver.RolloutWorker = TimedRolloutWorker
     connect_ray(None)
     started = time.perf_counter()
     cells = []

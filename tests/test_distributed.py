@@ -16,9 +16,9 @@ from pathlib import Path
 import pytest
 
 from rode.checkpoint import Checkpoint
-from rode.config import build_config
-from rode.envs.registry import map_preset
+from rode.config import build_config, map_preset
 from rode.episode_buffer import Episode
+from rode.role_action_spaces import FitRequest, RoleFit
 from services.distributed.driver import DistributedOptions, DistributedTrainer
 from services.distributed.replay_learner import ReplayLearner
 
@@ -57,7 +57,7 @@ def test_two_actor_run_streams_episodes_from_both(ray_session: None, tmp_path: P
     for key in ("return_mean", "td_loss", "role_td_loss", "samples_per_insert", "epsilon"):
         assert key in final, key
     assert (tmp_path / "learning_curves.png").stat().st_size > 0
-    sources = trainer.last_sources
+    sources = trainer.handle.last_sources
     assert set(sources) == {"0", "1"}
     for episodes, first_version, last_version, _ in sources.values():
         assert episodes > 10
@@ -89,13 +89,13 @@ def test_first_batch_waits_for_episodes_the_buffer_holds(
     try:
         assert held.wait(30)
         time.sleep(0.5)
-        assert learner.stats()["learner_steps"] == 0
+        assert learner.stats().learner_steps == 0
         release.set()
         inserter.join(30)
         deadline = time.monotonic() + 30
-        while learner.stats()["learner_steps"] == 0 and time.monotonic() < deadline:
+        while learner.stats().learner_steps == 0 and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert learner.stats()["learner_steps"] > 0
+        assert learner.stats().learner_steps > 0
     finally:
         release.set()
         learner.stop()
@@ -109,18 +109,18 @@ def test_killed_rollout_actor_is_restarted(ray_session: None, tmp_path: Path) ->
     thread = threading.Thread(target=lambda: result.update(trainer.run()))
     thread.start()
     deadline = time.time() + 60
-    while not trainer.workers or len(trainer.workers) < 2:
+    while not trainer.handle.workers or len(trainer.handle.workers) < 2:
         assert time.time() < deadline
         time.sleep(0.2)
     time.sleep(3.0)
-    ray.kill(trainer.workers[0])
+    ray.kill(trainer.handle.workers[0])
     thread.join(timeout=240)
     assert not thread.is_alive()
     assert result["actor_restarts"] >= 1
-    assert trainer.incarnations[0] >= 1
+    assert trainer.handle.incarnations[0] >= 1
     assert result["env_steps"] >= 4000
     # The restarted incarnation produced episodes too, with current weights.
-    episodes, _, last_version, incarnation = trainer.last_sources["0"]
+    episodes, _, last_version, incarnation = trainer.handle.last_sources["0"]
     assert episodes > 0
     assert incarnation >= 1 and last_version > 1
 
@@ -132,7 +132,7 @@ def test_samples_per_insert_held_near_target(
     trainer = _trainer(tmp_path, steps=3000, actors=actors, samples_per_insert=16)
     final = trainer.run()
     state = trainer.sink.saved[-1].documents["replay_learner"]
-    counted = state["inserts"] - 32  # the first batch_size episodes owe no samples
+    counted = state["inserts"] - 31  # episodes before the first batch owe no samples
     tolerance = 2 * 32 / counted  # the limiter's error buffer, as a ratio
     assert abs(final["samples_per_insert"] - 16) <= tolerance + 0.5
 
@@ -260,3 +260,42 @@ def _stop_cluster(temp: Path) -> None:
     for proc in alive:
         proc.kill()
     shutil.rmtree(temp, ignore_errors=True)
+
+
+def test_checkpoint_answers_while_a_role_fit_is_running(
+    ray_session: None, random_episodes: Callable[..., list[Episode]]
+) -> None:
+    """A slow clustering service (the gRPC client retries for minutes) must not hold the
+    network lock: the driver gives a checkpoint request 60 s."""
+    config = _config(1000, batch_size=4, clustering_start_steps=1, publish_interval=1)
+    learner = ReplayLearner(config.to_dict(), None, "test-slow-fit")
+    fitting, release = threading.Event(), threading.Event()
+    inner = learner.learner.clusterer
+
+    class SlowClusterer:
+        """A clustering service that takes its time (the gRPC client retries for minutes)."""
+
+        def fit(self, request: FitRequest) -> RoleFit:
+            fitting.set()
+            release.wait(30)
+            return inner.fit(request)
+
+    learner.learner.clusterer = SlowClusterer()
+    learner.start()
+    try:
+        learner.insert(random_episodes(MAP, 8, envs=2))
+        assert fitting.wait(30)
+        answered: list[Checkpoint] = []
+        asker = threading.Thread(target=lambda: answered.append(learner.checkpoint()))
+        asker.start()
+        asker.join(5)
+        assert answered, "checkpoint() waited for the role fit"
+        assert answered[0].documents["role_action_spaces"]["version"] == 0
+        release.set()
+        deadline = time.monotonic() + 30
+        while learner.stats().role_space_version == 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert learner.stats().role_space_version == 1
+    finally:
+        release.set()
+        learner.stop()

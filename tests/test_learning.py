@@ -14,9 +14,10 @@ import pytest
 import torch
 
 from rode.actor import Actor, run_episodes
-from rode.config import build_config
-from rode.envs.registry import make_env, map_preset
-from rode.local_trainer import EVAL_SEED_OFFSET, LocalTrainer
+from rode.config import build_config, map_preset
+from rode.envs.registry import make_env
+from rode.evaluation import EVAL_SEED_OFFSET
+from rode.local_trainer import LocalTrainer
 
 NAME = "toy/rendezvous"
 STEPS = {"qmix": 5_000, "rode": 10_000}

@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from services.distributed.rate_limiter import RateLimiter
+from rode.rate_limiter import RateLimiter
 
 
 def _insert(lim: RateLimiter, timeout: float | None = 0) -> bool:
@@ -87,8 +87,23 @@ def test_ratio_held_with_a_fast_inserter_and_a_fast_sampler(spi: float) -> None:
     for t in threads:
         t.join()
     assert lim.inserts > 200
-    bound = lim.error_buffer / (lim.inserts - lim.min_size)
+    bound = lim.error_buffer / (lim.inserts - lim.min_size + 1)
     assert abs(lim.actual() - spi) <= bound + 1e-9
+
+
+@pytest.mark.parametrize(("spi", "per_episode"), [(32.0, 1.0), (16.0, 0.5), (64.0, 2.0)])
+def test_one_process_samples_exactly_what_is_owed(spi: float, per_episode: float) -> None:
+    """Without a band the learner draws floor((I - min_size + 1) * rho / batch) batches: the
+    episode that fills the buffer to a batch is the first one owed any."""
+    lim = RateLimiter(samples_per_insert=spi, batch_size=32, min_size=32, error_buffer=0)
+    batches = 0
+    for inserted in range(1, 101):
+        lim.insert()
+        while lim.try_sample():
+            batches += 1
+        owed = max(0, inserted - 31) * per_episode
+        assert batches == int(owed), inserted
+    assert lim.actual() == pytest.approx(spi, rel=0.02)
 
 
 def test_close_releases_waiters() -> None:

@@ -7,9 +7,9 @@ import dataclasses
 import pytest
 import torch
 
-from rode.config import Config
-from rode.envs.registry import make_env, map_preset
-from rode.local_trainer import play
+from rode.config import Config, map_preset
+from rode.envs.registry import make_env
+from rode.evaluation import play
 from rode.networks import RodeNetworks
 from rode.value_estimates import returns_to_go, value_estimates
 

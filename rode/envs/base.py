@@ -8,6 +8,7 @@ target of a truncated episode need it.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Protocol
@@ -93,6 +94,30 @@ class StepBatch:
             final_avail=final[2],
             final_alive=final[3],
         )
+
+    @classmethod
+    def with_resets(
+        cls,
+        final: Observation,
+        reward: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+        battle_won: np.ndarray,
+        restart: Callable[[np.ndarray], Observation],
+    ) -> StepBatch:
+        """The batch after a step, with every finished env restarted: the one auto-reset.
+
+        ``final`` is the post-step view of all envs; ``restart(idx)`` begins new episodes in
+        envs ``idx`` and returns their first observation (rows for ``idx`` only).
+        """
+        nxt = final
+        done = terminated | truncated
+        if done.any():
+            idx = np.flatnonzero(done)
+            nxt = (final[0].copy(), final[1].copy(), final[2].copy(), final[3].copy())
+            for x, fresh in zip(nxt, restart(idx), strict=True):
+                x[idx] = fresh
+        return cls.after_step(nxt, final, reward, terminated, truncated, battle_won)
 
     def final_view(self) -> StepBatch:
         """The post-step view alone, as if no env had been reset."""

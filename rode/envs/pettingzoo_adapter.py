@@ -14,13 +14,20 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from rode.envs.base import EnvSpec, StepBatch, first_step
+from rode.envs.base import EnvSpec, Observation, StepBatch, first_step
 
-REWARD_REDUCTIONS = {"mean": np.mean, "sum": np.sum}
+REWARD_REDUCTIONS: dict[str, Callable[[list[float]], np.floating]] = {
+    "mean": np.mean,
+    "sum": np.sum,
+}
 
 
-def _obs_space(space: spaces.Space) -> spaces.Space:
-    return space["observation"] if isinstance(space, spaces.Dict) else space
+def _obs_size(space: spaces.Space, agent: str) -> int:
+    """Features in one flat observation, under the ``observation`` key of a masked env."""
+    inner = space["observation"] if isinstance(space, spaces.Dict) else space
+    if inner.shape is None:
+        raise ValueError(f"agent {agent} has an observation space without a shape: {inner}")
+    return int(np.prod(inner.shape))
 
 
 class PettingZooBatchedEnv:
@@ -50,7 +57,7 @@ class PettingZooBatchedEnv:
             if not isinstance(env.action_space(agent), spaces.Discrete):
                 raise ValueError(f"{name}: agent {agent} has a non-discrete action space")
         self._n_actions = [int(env.action_space(a).n) for a in self.agents]
-        obs_dims = [int(np.prod(_obs_space(env.observation_space(a)).shape)) for a in self.agents]
+        obs_dims = [_obs_size(env.observation_space(a), a) for a in self.agents]
         env.reset(seed=seed)
         limit = getattr(env.unwrapped, "max_cycles", None) or getattr(env, "max_cycles", 0)
         self.spec = EnvSpec(
@@ -80,7 +87,7 @@ class PettingZooBatchedEnv:
             avail[i, j, : self._n_actions[j]] = True if mask is None else np.asarray(mask, bool)
             alive[i, j] = True
 
-    def _empty(self) -> tuple[np.ndarray, ...]:
+    def _empty(self) -> Observation:
         b, n, s = self.num_envs, self.spec.n_agents, self.spec
         return (
             np.zeros((b, n, s.obs_dim), np.float32),
@@ -120,16 +127,16 @@ class PettingZooBatchedEnv:
             if not env.agents or all(terms.get(a) or truncs.get(a) for a in live):
                 terminated[i] = any(terms.get(a, False) for a in live)
                 truncated[i] = not terminated[i]
-        done = terminated | truncated
-        nxt = tuple(x.copy() for x in final) if done.any() else final
-        for i in np.flatnonzero(done):
-            for x in nxt[:3]:
-                x[i] = 0
-            nxt[3][i] = False
-            self._reset_one(int(i), nxt)
-        if done.any():
+        batch = StepBatch.with_resets(final, reward, terminated, truncated, won, self._restart)
+        if batch.done.any():
             self._episode += 1
-        return StepBatch.after_step(nxt, final, reward, terminated, truncated, won)
+        return batch
+
+    def _restart(self, idx: np.ndarray) -> Observation:
+        fresh = self._empty()
+        for i in idx:
+            self._reset_one(int(i), fresh)
+        return fresh[0][idx], fresh[1][idx], fresh[2][idx], fresh[3][idx]
 
     def close(self) -> None:
         for env in self.envs:

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from rode.envs.base import EnvSpec, StepBatch, first_step
+from rode.envs.base import EnvSpec, Observation, StepBatch, first_step
 
 MOVES = np.array([-1, 0, 1])
 
@@ -96,14 +96,13 @@ class ToyBatchedEnv:
         self.t += 1
         reward = (self.pos == self.goal[:, None]).mean(axis=1).astype(np.float32)
         ended = self.t >= self.task.episode_limit
-        final = self._observe()
-        if ended.any():
-            self._reset_envs(np.flatnonzero(ended))
-            obs, state, avail, alive = self._observe()
-        else:
-            obs, state, avail, alive = final
         no = np.zeros(self.num_envs, dtype=bool)
-        return StepBatch.after_step((obs, state, avail, alive), final, reward, ended, no, no.copy())
+        return StepBatch.with_resets(self._observe(), reward, ended, no, no.copy(), self._restart)
+
+    def _restart(self, idx: np.ndarray) -> Observation:
+        self._reset_envs(idx)
+        obs, state, avail, alive = self._observe()
+        return obs[idx], state[idx], avail[idx], alive[idx]
 
     def close(self) -> None:
         pass

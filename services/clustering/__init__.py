@@ -4,3 +4,16 @@
 ``client.GrpcClusterer`` is the learner's side. Importing this package stays cheap: the protobuf
 code is generated only when ``services.clustering.proto`` is first imported.
 """
+
+from __future__ import annotations
+
+from rode.role_action_spaces import Clusterer, LocalClusterer
+
+
+def make_clusterer(address: str | None) -> Clusterer:
+    """A gRPC client of the service at ``address`` (host:port), else fitting in this process."""
+    if not address:
+        return LocalClusterer()
+    from services.clustering.client import GrpcClusterer
+
+    return GrpcClusterer(address)

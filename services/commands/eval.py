@@ -10,8 +10,8 @@ import json
 
 from rode.checkpoint import CheckpointError
 from rode.config import Config, ConfigError, apply
-from rode.envs.registry import UnknownEnvError, make_env
-from rode.local_trainer import play
+from rode.envs.registry import UnknownEnvError, env_spec
+from rode.evaluation import play
 from rode.networks import RodeNetworks
 from rode.reporting import summarize
 from rode.transfer import TransferError, saved_spec, transfer_networks
@@ -48,9 +48,7 @@ def run(args: argparse.Namespace) -> int:
         ckpt = load_checkpoint(args.checkpoint, args.registry, args.artifacts)
         config = apply(Config(), ckpt.metadata["config"])
         map_name = args.map or config.map
-        env = make_env(map_name, 1, args.seed, **config.env_options())
-        spec = env.spec
-        env.close()
+        spec = env_spec(map_name, **config.env_options())
     except (CheckpointError, RegistryError, ConfigError, UnknownEnvError) as exc:
         raise UsageError(str(exc)) from None
     saved = saved_spec(ckpt)

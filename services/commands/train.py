@@ -15,13 +15,23 @@ import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rode.checkpoint import Checkpoint, CheckpointError
-from rode.config import ABLATIONS, ALGOS, Config, ConfigError, build_config, parse_sets
-from rode.envs.registry import UnknownEnvError, map_preset
+from rode.config import (
+    Ablation,
+    Algo,
+    Config,
+    ConfigError,
+    build_config,
+    map_preset,
+    parse_sets,
+)
+from rode.envs.registry import UnknownEnvError
 from rode.local_trainer import LocalTrainer
 from rode.reporting import rotate_run_files, trim_run_files
-from rode.role_action_spaces import Clusterer, LocalClusterer
+from rode.training_loop import TrainingLoop
+from services.clustering import make_clusterer
 from services.distributed.driver import (
     DistributedOptions,
     DistributedTrainer,
@@ -31,6 +41,9 @@ from services.distributed.driver import (
 from services.errors import UsageError
 from services.registry import RegistryError, load_checkpoint, open_registry
 
+if TYPE_CHECKING:  # the server module generates protobuf code on import; --local needs none
+    from services.clustering.server import ClusteringServer
+
 DEFAULT_REGISTRY = "file://runs/registry"
 DEFAULT_MAP = "3m"
 
@@ -39,8 +52,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train RODE, QMIX or VDN")
     p.add_argument("--local", action="store_true", help="run everything in this process")
     p.add_argument("--map", help=f"built-in map or PettingZoo module (default {DEFAULT_MAP})")
-    p.add_argument("--algo", choices=ALGOS)
-    p.add_argument("--ablation", choices=ABLATIONS)
+    p.add_argument("--algo", choices=tuple(Algo))
+    p.add_argument("--ablation", choices=tuple(Ablation))
     p.add_argument("--steps", type=int, help="env steps to train for")
     p.add_argument("--seed", type=int)
     p.add_argument("--config", help="YAML or JSON file of config keys")
@@ -91,7 +104,7 @@ def _overrides(args: argparse.Namespace) -> dict[str, object]:
     return sets
 
 
-def _clustering_address(spec: str) -> tuple[str | None, object | None]:
+def _clustering_address(spec: str) -> tuple[str | None, ClusteringServer | None]:
     """(address or None for in-process fitting, the embedded server to stop afterwards)."""
     if spec == "inline":
         return None, None
@@ -101,14 +114,6 @@ def _clustering_address(spec: str) -> tuple[str | None, object | None]:
         server, address = start_embedded_server()
         return address, server
     return spec, None
-
-
-def _clusterer(address: str | None) -> Clusterer:
-    if address is None:
-        return LocalClusterer()
-    from services.clustering.client import GrpcClusterer
-
-    return GrpcClusterer(address)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -146,9 +151,10 @@ def run(args: argparse.Namespace) -> int:
         )
     address, server = _clustering_address(args.clustering)
     try:
+        trainer: TrainingLoop
         if args.local:
             trainer = LocalTrainer(
-                config, run_dir, _clusterer(address), sink=save, quiet=args.quiet, name=name
+                config, run_dir, make_clusterer(address), sink=save, quiet=args.quiet, name=name
             )
         else:
             trainer = _distributed(args, config, run_dir, name, address, save)
@@ -177,7 +183,7 @@ def _stop_on_signal(request_stop: Callable[[], None]) -> Iterator[None]:
     """
 
     def on_signal(signum: int, _frame: object) -> None:
-        signal.signal(signum, previous[signum])
+        signal.signal(signum, previous[signal.Signals(signum)])
         print(f"{signal.Signals(signum).name}: saving a checkpoint, then stopping", file=sys.stderr)
         request_stop()
 

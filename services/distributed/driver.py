@@ -1,16 +1,14 @@
-"""The driver of a distributed run: starts the replay learner and rollout workers, restarts
-workers that die, schedules evaluation and checkpoints, and writes the same metrics.jsonl,
-progress lines and plots as the one-process trainer.
+"""The distributed wiring: the replay learner and rollout workers as Ray actors, run on the
+schedule of ``rode.training_loop`` (the same as one process: the same rows, progress lines,
+checkpoints and plots).
 
-Learner env steps (lengths of inserted episodes) are the run's clock: the step budget, the
-epsilon schedule, t_e and the evaluation interval all read it.
+``RayLearner`` is the loop's learner handle: it starts the actors, restarts rollout workers
+that die, and turns a learner that dies or stops answering into a one-line ``RunFailed``.
 """
 
 from __future__ import annotations
 
 import os
-import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,16 +18,16 @@ from ray.exceptions import GetTimeoutError, RayActorError, RayError
 
 from rode.checkpoint import Checkpoint
 from rode.config import Config
-from rode.envs.registry import make_env
+from rode.envs.registry import env_spec
 from rode.learner import check_env_supports
-from rode.local_trainer import EVAL_SEED_OFFSET, PROGRESS_SECONDS, Progress
-from rode.reporting import RunRecord, append_row, run_metadata, say, write_run_plots
+from rode.training_loop import CheckpointSink, Clock, LearnerStats, Progress, TrainingLoop
 from services.distributed import metrics
 from services.distributed.replay_learner import ReplayLearner
 from services.distributed.rollout import EvalWorker, RolloutWorker
 from services.errors import RunFailed
 
 COLLECT_STEPS = 25  # actor steps per collect call: a restart loses at most this much work
+POLL_S = 1.0  # the longest advance() waits for a rollout worker
 LEARNER_TIMEOUT_S = 60.0  # a learner that takes longer to answer a call is taken for dead
 # ...except for its first answer, which waits for Ray to start the actor's process and for
 # it to import torch: over 60 s on a 2-core machine with two busy processes beside it.
@@ -64,209 +62,158 @@ def default_actors() -> int:
     return max(1, cpus - 1)
 
 
-class DistributedTrainer:
+class RayLearner:
+    """The ``LearnerHandle`` of a distributed run: the replay learner actor, the rollout
+    workers that feed it and the evaluation worker."""
+
     def __init__(
         self,
         config: Config,
-        run_dir: str | Path,
         options: DistributedOptions,
-        sink: Callable[[Checkpoint], str],
-        quiet: bool = False,
+        learner_cls: type[ReplayLearner] = ReplayLearner,
+        worker_cls: type[RolloutWorker] = RolloutWorker,
     ) -> None:
-        self.config, self.options, self.sink, self.quiet = config, options, sink, quiet
-        self.run_dir = Path(run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.metrics_path = self.run_dir / "metrics.jsonl"
-        env = make_env(config.map, 1, config.seed, **config.env_options())
-        self.spec = env.spec
-        env.close()
-        check_env_supports(config, self.spec)
-        self.tags = {"map": config.map, "run": options.run}
-        self.progress = Progress(
-            next_log=config.log_interval, next_checkpoint=config.checkpoint_interval
-        )
-        self.record = RunRecord(self.run_dir, options.run, config, self.spec)
-        self.stop_requested = False
-        self.last_checkpoint: str | None = None
-        self.last_sources: dict[str, list[int]] = {}
-        self.saved_versions = 0
+        """``learner_cls`` and ``worker_cls`` let a benchmark run instrumented subclasses."""
+        self.config, self.options = config, options
         cfg = config.to_dict()
         cpus = float(ray.cluster_resources().get("CPU", 1))
         worker_cpus = max(0.1, min(1.0, (cpus - 1) / max(1, options.actors)))
-        self._learner = (
-            ray.remote(ReplayLearner)
-            .options(
-                num_cpus=1,
-                num_gpus=options.learner_gpus,
-                max_concurrency=options.actors + 8,
-            )
+        # Actor handles are Any: Ray's stubs do not type ``handle.method.remote``.
+        self.learner: Any = (
+            ray.remote(learner_cls)
+            .options(num_cpus=1, num_gpus=options.learner_gpus, max_concurrency=options.actors + 8)
             .remote(cfg, options.clustering, options.run)
         )
-        self._worker_cls = ray.remote(RolloutWorker).options(num_cpus=worker_cpus)
-        self._eval = (
-            ray.remote(EvalWorker).options(num_cpus=0).remote(cfg, self._learner, options.run)
+        self._worker_cls: Any = ray.remote(worker_cls).options(num_cpus=worker_cpus)
+        self._eval: Any = (
+            ray.remote(EvalWorker).options(num_cpus=0).remote(cfg, self.learner, options.run)
         )
-        self._learner_answered = False
+        self._eval_ref: ray.ObjectRef | None = None
+        self._answered = False
+        self.tags = {"map": config.map, "run": options.run}
         self.incarnations = dict.fromkeys(range(options.actors), 0)
         self.workers: dict[int, Any] = {}
+        self._inflight: dict[ray.ObjectRef, int] = {}  # collect calls -> the worker's id
+        self.restarts = 0
+        self.actor_env_steps = 0
+        self._checkpoints = 0  # taken by this process, for the registry versions gauge
+        self.last_sources: dict[str, list[int]] = {}
 
-    def request_stop(self) -> None:
-        """End the run at the next poll with a checkpoint (safe from a signal handler)."""
-        self.stop_requested = True
-
-    # -- the learner, guarded: its death ends the run with a one-line message ----------------
-
-    def _learner_call(self, method: str, *args: Any) -> Any:
-        timeout = LEARNER_TIMEOUT_S if self._learner_answered else LEARNER_START_TIMEOUT_S
+    def _answer(self, call: ray.ObjectRef, what: str) -> Any:
+        """The learner's answer to ``call``; if it died or hangs, RunFailed naming ``what``."""
+        timeout = LEARNER_TIMEOUT_S if self._answered else LEARNER_START_TIMEOUT_S
         try:
-            answer = ray.get(getattr(self._learner, method).remote(*args), timeout=timeout)
-            self._learner_answered = True
+            answer = ray.get(call, timeout=timeout)
+            self._answered = True
             return answer
         except RayActorError:
             why = "died"
         except GetTimeoutError:
-            why = f"did not answer {method}() within {timeout:.0f} s"
+            why = f"did not answer {what} within {timeout:.0f} s"
         except RayError as exc:
             why = f"failed: {str(exc).strip().splitlines()[-1]}"
-        last = self.last_checkpoint or "none"
-        raise RunFailed(f"the replay learner {why}; last checkpoint: {last}") from None
-
-    def restore(self, ckpt: Checkpoint) -> None:
-        self._learner_call("restore", ckpt)
-        p = ckpt.documents.get("driver")
-        if p:
-            self.progress = Progress(**p)
+        raise RunFailed(f"the replay learner {why}") from None
 
     # -- rollout workers ---------------------------------------------------------------------
 
-    def _start_worker(self, actor_id: int) -> Any:
+    def _start_worker(self, actor_id: int) -> None:
         worker = self._worker_cls.remote(
             self.config.to_dict(),
-            self._learner,
+            self.learner,
             actor_id,
             self.incarnations[actor_id],
             self.options.run,
         )
         self.workers[actor_id] = worker
-        return worker
+        self._inflight[worker.collect.remote(COLLECT_STEPS)] = actor_id
 
-    def _restart_worker(self, actor_id: int) -> Any:
+    def _restart_worker(self, actor_id: int) -> None:
         self.incarnations[actor_id] += 1
-        self.progress.restarts += 1
+        self.restarts += 1
         metrics.counter("rode_actor_restarts").inc(1, tags=self.tags)
-        return self._start_worker(actor_id)
+        self._start_worker(actor_id)
 
-    # -- checkpoints -------------------------------------------------------------------------
+    # -- the handle --------------------------------------------------------------------------
 
-    def save(self, stats: dict[str, Any]) -> str:
-        ckpt: Checkpoint = self._learner_call("checkpoint")
-        ckpt.metadata = run_metadata(
-            self.config,
-            self.spec,
-            stats["env_steps"],
-            stats["learner_steps"],
-            stats["role_space_version"],
-            self.progress.last_test,
-        )
-        ckpt.documents["driver"] = vars(self.progress)
-        self.last_checkpoint = self.sink(ckpt)
-        self.record.checkpoint_saved(self.last_checkpoint)
-        self.saved_versions += 1
-        metrics.gauge("rode_registry_versions").set(self.saved_versions, tags=self.tags)
-        metrics.gauge("rode_checkpoint_env_steps").set(stats["env_steps"], tags=self.tags)
-        return self.last_checkpoint
-
-    # -- the loop ------------------------------------------------------------------------------
-
-    def _row(self, stats: dict[str, Any], steps_per_s: float, rollout: dict[str, float]) -> dict:
-        row = {
-            **{k: v for k, v in stats.items() if k not in ("role_action_spaces", "sources")},
-            "steps_per_s": steps_per_s,
-            "actor_restarts": self.progress.restarts,
-            "actor_env_steps": rollout["env_steps"],
-            **self.progress.last_test,
-        }
-        return row
-
-    def run(self) -> dict[str, Any]:
-        cfg, p = self.config, self.progress
-        self._learner_call("start")
-        self._started = time.perf_counter()
-        inflight: dict[ray.ObjectRef, int] = {}
+    def start(self) -> None:
+        self._answer(self.learner.start.remote(), "start()")
         for actor_id in self.incarnations:
-            inflight[self._start_worker(actor_id).collect.remote(COLLECT_STEPS)] = actor_id
-        rollout = {"env_steps": 0.0}
-        eval_ref: ray.ObjectRef | None = None
-        stats = self._learner_call("stats")
-        clock = (time.perf_counter(), stats["env_steps"])
-        last_said = time.perf_counter()
-        row: dict[str, Any] = {}
-        while stats["env_steps"] < cfg.steps and not self.stop_requested:
-            ready, _ = ray.wait(list(inflight), num_returns=1, timeout=1.0)
-            for ref in ready:
-                actor_id = inflight.pop(ref)
-                try:
-                    rollout["env_steps"] += ray.get(ref)["env_steps"]
-                    worker = self.workers[actor_id]
-                except RayActorError:
-                    self._learner_call("status")  # a dead learner ends the run instead
-                    worker = self._restart_worker(actor_id)
-                inflight[worker.collect.remote(COLLECT_STEPS)] = actor_id
-            if eval_ref is not None and ray.wait([eval_ref], timeout=0)[0]:
-                p.last_test = ray.get(eval_ref)
-                eval_ref = None
-            stats = self._learner_call("stats")
-            if stats["role_space_version"] > self.record.fit_version:
-                self.record.role_fit(
-                    stats["env_steps"],
-                    stats["role_space_version"],
-                    *self._learner_call("action_repr"),
-                )
-            if stats["env_steps"] >= p.next_eval and eval_ref is None:
-                eval_ref = self._eval.evaluate.remote(
-                    cfg.eval_episodes, cfg.seed + EVAL_SEED_OFFSET
-                )
-                p.next_eval += cfg.eval_interval
-            now = time.perf_counter()
-            rate = (stats["env_steps"] - clock[1]) / max(now - clock[0], 1e-9)
-            # The row at the budget is written by _finish, after the final evaluation.
-            if p.next_log <= stats["env_steps"] < cfg.steps:
-                row = self._row(self._learner_call("stats", True), rate, rollout)
-                append_row(self.metrics_path, row)
-                self._say(row)
-                clock, last_said = (now, stats["env_steps"]), now
-                p.next_log += cfg.log_interval
-            elif now - last_said > PROGRESS_SECONDS:
-                self._say(self._row(stats, rate, rollout))
-                last_said = now
-            if stats["env_steps"] >= p.next_checkpoint:
-                self.save(stats)
-                p.next_checkpoint += cfg.checkpoint_interval
-        return self._finish(inflight, stats, rollout)
+            self._start_worker(actor_id)
 
-    def _finish(
-        self, inflight: dict[ray.ObjectRef, int], stats: dict[str, Any], rollout: dict
-    ) -> dict[str, Any]:
+    def advance(self) -> Clock:
+        """Hand back finished collect calls and issue the next; restart workers that died."""
+        ready, _ = ray.wait(list(self._inflight), num_returns=1, timeout=POLL_S)
+        for ref in ready:
+            actor_id = self._inflight.pop(ref)
+            try:
+                self.actor_env_steps += ray.get(ref)["env_steps"]
+            except RayActorError:
+                self._answer(self.learner.status.remote(), "status()")  # a dead learner ends it
+                self._restart_worker(actor_id)
+                continue
+            self._inflight[self.workers[actor_id].collect.remote(COLLECT_STEPS)] = actor_id
+        stats = self.stats()  # also refreshes the learner's gauges, about once a second
+        return Clock(stats.env_steps, stats.episodes, stats.role_space_version, self.restarts)
+
+    def stats(self, new_window: bool = False) -> LearnerStats:
+        stats: LearnerStats = self._answer(self.learner.stats.remote(new_window), "stats()")
+        stats.extra |= {"actor_restarts": self.restarts, "actor_env_steps": self.actor_env_steps}
+        return stats
+
+    def action_repr(self) -> Any:
+        return self._answer(self.learner.action_repr.remote(), "action_repr()")
+
+    def start_evaluation(self, episodes: int, seed: int) -> None:
+        self._eval_ref = self._eval.evaluate.remote(episodes, seed)
+
+    def evaluation(self, wait: bool = False) -> dict[str, Any] | None:
+        if self._eval_ref is None or not (wait or ray.wait([self._eval_ref], timeout=0)[0]):
+            return None
+        result, self._eval_ref = ray.get(self._eval_ref), None
+        return result
+
+    def checkpoint(self) -> Checkpoint:
+        ckpt: Checkpoint = self._answer(self.learner.checkpoint.remote(), "checkpoint()")
+        self._checkpoints += 1
+        metrics.gauge("rode_registry_versions").set(self._checkpoints, tags=self.tags)
+        env_steps = ckpt.documents["replay_learner"]["env_steps"]
+        metrics.gauge("rode_checkpoint_env_steps").set(env_steps, tags=self.tags)
+        return ckpt
+
+    def restore(self, ckpt: Checkpoint, progress: Progress) -> None:
+        self._answer(self.learner.restore.remote(ckpt), "restore()")
+        self.restarts = progress.restarts
+
+    def stop(self) -> None:
         for worker in self.workers.values():
             ray.kill(worker)
-        self._learner_call("stop")
-        cfg = self.config
-        self.progress.last_test = ray.get(
-            self._eval.evaluate.remote(cfg.eval_episodes, cfg.seed + EVAL_SEED_OFFSET)
-        )
-        stats = self._learner_call("stats", True)
-        self.last_sources = stats["sources"]
-        row = self._row(
-            stats, rollout["env_steps"] / (time.perf_counter() - self._started), rollout
-        )
-        append_row(self.metrics_path, row)
-        self.save(stats)
-        action_repr, spaces = self._learner_call("action_repr")
-        write_run_plots(self.run_dir, cfg, self.spec, action_repr, spaces)
-        ray.kill(self._eval)
-        ray.kill(self._learner)
-        return row | {"stopped": self.stop_requested}
+        self._answer(self.learner.stop.remote(), "stop()")
+        self.last_sources = self._answer(self.learner.sources.remote(), "sources()")
 
-    def _say(self, row: dict[str, Any]) -> None:
-        if not self.quiet:
-            say(row, self.config.steps)
+    def close(self) -> None:
+        ray.kill(self._eval)
+        ray.kill(self.learner)
+
+
+class DistributedTrainer(TrainingLoop):
+    """A distributed run: ``TrainingLoop`` over a ``RayLearner``."""
+
+    def __init__(
+        self,
+        config: Config,
+        run_dir: str | Path,
+        options: DistributedOptions,
+        sink: CheckpointSink,
+        quiet: bool = False,
+    ) -> None:
+        spec = env_spec(config.map, **config.env_options())
+        check_env_supports(config, spec)
+        super().__init__(
+            config, spec, RayLearner(config, options), run_dir, options.run, sink, quiet
+        )
+
+    def run(self) -> dict[str, Any]:
+        try:
+            return super().run()
+        except RunFailed as exc:
+            raise RunFailed(f"{exc}; last checkpoint: {self.last_checkpoint or 'none'}") from None

@@ -3,7 +3,9 @@
 Rollout workers call ``insert`` (which blocks while the learner is behind, by the rate
 limiter) and pull weights with ``weights(known_version)``; a background thread samples and
 updates. Weights, role action spaces and action representations travel together as the
-networks' state dict, published with a single ``ray.put`` per publish interval.
+networks' state dict, published with a single ``ray.put`` per publish interval. A role fit
+runs on that thread outside the network lock (on a copy of {z_a}; the new spaces switch in
+under the lock), so a slow clustering service never holds up a checkpoint or a weight pull.
 """
 
 from __future__ import annotations
@@ -20,23 +22,16 @@ import torch
 
 from rode.checkpoint import Checkpoint
 from rode.config import Config, apply
-from rode.envs.registry import make_env
+from rode.envs.registry import env_spec
 from rode.episode_buffer import Episode, EpisodeBuffer
 from rode.learner import Learner
+from rode.rate_limiter import RateLimiter
 from rode.reporting import role_counts
-from rode.role_action_spaces import Clusterer, LocalClusterer
+from rode.training_loop import LearnerStats
+from services.clustering import make_clusterer
 from services.distributed import metrics
-from services.distributed.rate_limiter import RateLimiter
 
 RECENT_EPISODES = 100
-
-
-def make_clusterer(address: str | None) -> Clusterer:
-    if not address:
-        return LocalClusterer()
-    from services.clustering.client import GrpcClusterer
-
-    return GrpcClusterer(address)
 
 
 class ReplayLearner:
@@ -45,9 +40,7 @@ class ReplayLearner:
         if cfg.learner_threads:
             torch.set_num_threads(cfg.learner_threads)
         torch.manual_seed(cfg.seed)
-        env = make_env(cfg.map, 1, cfg.seed, **cfg.env_options())
-        self.spec = env.spec
-        env.close()
+        self.spec = env_spec(cfg.map, **cfg.env_options())
         self.tags = {"map": cfg.map, "run": run}
         device = "cuda" if ray.get_gpu_ids() and torch.cuda.is_available() else "cpu"
         self.learner = Learner(self.spec, cfg, make_clusterer(clustering), device)
@@ -64,7 +57,7 @@ class ReplayLearner:
         self._lags: list[int] = []
         self._role_counts = np.zeros(self.learner.networks.n_roles, dtype=np.int64)
         # actor id -> [episodes, first policy version, last policy version, last incarnation]
-        self.sources: dict[int, list[int]] = {}
+        self._sources: dict[int, list[int]] = {}
         self._lock = threading.Lock()  # the buffer and the counters
         self._net_lock = threading.Lock()  # the networks: updates vs. checkpoints
         self._stop = threading.Event()
@@ -92,7 +85,7 @@ class ReplayLearner:
                 self.episodes += 1
                 self._recent.append((ep.episode_return, ep.battle_won))
                 lag = self.version - ep.policy_version
-                src = self.sources.setdefault(ep.actor_id, [0, ep.policy_version, 0, 0])
+                src = self._sources.setdefault(ep.actor_id, [0, ep.policy_version, 0, 0])
                 src[0] += 1
                 src[2:] = [ep.policy_version, ep.incarnation]
                 self._lags.append(lag)
@@ -116,7 +109,7 @@ class ReplayLearner:
 
     def weights(self, known_version: int) -> tuple[int, tuple[ray.ObjectRef], float] | None:
         """The latest weights if newer than ``known_version`` (the ref is wrapped, not resolved)."""
-        if known_version >= self.version:
+        if known_version >= self.version or self._weights is None:
             return None
         return self.version, (self._weights,), self.config.epsilon_at(self.env_steps)
 
@@ -141,61 +134,68 @@ class ReplayLearner:
             self._error = traceback.format_exc(limit=5)
 
     def _update_once(self) -> None:
-        cfg = self.config
+        cfg, learner = self.config, self.learner
         with self._lock:
             batch = self.buffer.sample(cfg.batch_size)
             env_steps = self.env_steps
         start = time.perf_counter()
         with self._net_lock:
-            result = self.learner.update(batch)
-            refit = self.learner.maybe_fit_roles(env_steps)
-            if refit or self.learner.updates % cfg.publish_interval == 0:
+            result = learner.update(batch)
+            request = learner.role_fit_request(env_steps)
+            if request is None and learner.updates % cfg.publish_interval == 0:
                 self._publish()
         metrics.update_latency().observe(time.perf_counter() - start, tags=self.tags)
         metrics.counter("rode_learner_updates").inc(1, tags=self.tags)
+        if request is not None:
+            # k-means, maybe over gRPC with retries: outside the network lock, so checkpoints
+            # and weight pulls answer meanwhile; the new spaces switch in under it.
+            spaces = learner.fit_roles(request)
+            with self._net_lock:
+                learner.apply_role_fit(spaces, env_steps)
+                self._publish()
         for key, value in result.items():
             self._losses.setdefault(key, []).append(value)
 
     # -- called by the driver ----------------------------------------------------------------
 
-    def stats(self, new_window: bool = False) -> dict[str, Any]:
+    def stats(self, new_window: bool = False) -> LearnerStats:
         """Counters plus means over the current window (losses, policy lag, role counts);
         ``new_window`` starts the next one. Raises if the training thread crashed."""
         if self._error:
             raise RuntimeError(f"learner thread failed: {self._error}")
+        cfg, learner = self.config, self.learner
         with self._lock:
             losses, lags, counts = dict(self._losses), list(self._lags), self._role_counts.copy()
             if new_window:
                 self._losses, self._lags = {}, []
                 self._role_counts = np.zeros_like(self._role_counts)
             recent = list(self._recent)
-            out = {
-                **self.status(),
-                "episodes": self.episodes,
-                "learner_steps": self.learner.updates,
-                "replay_size": len(self.buffer),
-                "replay_bytes": self.buffer.nbytes,
-                "samples_per_insert": self.limiter.actual(),
-                "samples_per_insert_target": self.config.samples_per_insert,
-                "role_space_version": self.learner.role_space_version,
-                "role_action_spaces": self.learner.role_action_spaces,
-                "clustering_failures": self.learner.clustering_failures,
-                "duplicates": self.duplicates,
-                "sources": {str(k): list(v) for k, v in self.sources.items()},
-            }
-            if self.config.uses_roles:
-                out["role_counts"] = counts.tolist()
-        out.update({k: float(np.mean(v)) for k, v in losses.items()})
+            stats = LearnerStats.of(
+                learner,
+                self.env_steps,
+                self.episodes,
+                extra={
+                    "version": self.version,
+                    "replay_size": len(self.buffer),
+                    "replay_bytes": self.buffer.nbytes,
+                    "samples_per_insert": self.limiter.actual(),
+                    "samples_per_insert_target": cfg.samples_per_insert,
+                    "duplicates": self.duplicates,
+                },
+            )
+        window = stats.window
+        if cfg.uses_roles:
+            window["role_counts"] = counts.tolist()
+        window |= {k: float(np.mean(v)) for k, v in losses.items()}
         if lags:
-            out["policy_lag"] = float(np.mean(lags))
+            window["policy_lag"] = float(np.mean(lags))
         if recent:
-            out["return_mean"] = float(np.mean([r for r, _ in recent]))
-            out["battle_won_mean"] = float(np.mean([w for _, w in recent]))
-        self._report(out)
-        return out
+            window["return_mean"] = float(np.mean([r for r, _ in recent]))
+            window["battle_won_mean"] = float(np.mean([w for _, w in recent]))
+        self._report(stats.row())
+        return stats
 
-    def _report(self, s: dict[str, Any]) -> None:
-        tags = self.tags
+    def _report(self, row: dict[str, Any]) -> None:
         for name, key in [
             ("rode_replay_size", "replay_size"),
             ("rode_samples_per_insert", "samples_per_insert"),
@@ -209,8 +209,13 @@ class ReplayLearner:
             ("rode_role_td_loss", "role_td_loss"),
             ("rode_encoder_loss", "encoder_loss"),
         ]:
-            if s.get(key) is not None:
-                metrics.gauge(name).set(float(s[key]), tags=tags)
+            if row.get(key) is not None:
+                metrics.gauge(name).set(float(row[key]), tags=self.tags)
+
+    def sources(self) -> dict[str, list[int]]:
+        """Per rollout worker id: [episodes, first policy version, last one, last incarnation]."""
+        with self._lock:
+            return {str(k): list(v) for k, v in self._sources.items()}
 
     def checkpoint(self) -> Checkpoint:
         with self._net_lock, self._lock:

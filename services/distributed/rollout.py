@@ -15,8 +15,8 @@ import torch
 
 from rode.actor import Actor
 from rode.config import Config, apply
-from rode.envs.registry import make_env
-from rode.local_trainer import evaluate
+from rode.envs.registry import env_spec, make_env
+from rode.evaluation import evaluate
 from rode.networks import RodeNetworks
 from rode.reporting import role_counts
 from services.distributed import metrics
@@ -83,9 +83,8 @@ class EvalWorker:
     def __init__(self, config: dict[str, Any], learner: Any, run: str) -> None:
         torch.set_num_threads(1)
         self.config = apply(Config(), config).validate()
-        env = make_env(self.config.map, 1, self.config.seed, **self.config.env_options())
-        self.networks = RodeNetworks(env.spec, self.config)
-        env.close()
+        spec = env_spec(self.config.map, **self.config.env_options())
+        self.networks = RodeNetworks(spec, self.config)
         self.learner = learner
         self.tags = {"map": self.config.map, "run": run}
 

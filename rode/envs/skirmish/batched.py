@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from rode.envs.base import ActionKind, EnvSpec, StepBatch, first_step
+from rode.envs.base import ActionKind, EnvSpec, Observation, StepBatch, first_step
 from rode.envs.skirmish.ai import enemy_orders
 from rode.envs.skirmish.core import Battles
 from rode.envs.skirmish.maps import N_MOVE_ACTIONS, MapDef, get_map
@@ -75,6 +76,9 @@ class SkirmishBatchedEnv:
         self.last_action = np.full((num_envs, m.n_agents), -1, dtype=np.int64)
         self._avail = np.zeros((num_envs, m.n_agents, m.n_actions), dtype=bool)
         self.closed = False
+        # Called with the envs whose battle ended, before they restart: a renderer takes the
+        # last frame there (``rode plot --render``).
+        self.before_restart: Callable[[np.ndarray], None] | None = None
 
     # -- BatchedEnv -----------------------------------------------------------------------
     def reset(self) -> StepBatch:
@@ -162,24 +166,18 @@ class SkirmishBatchedEnv:
 
         obs, state, avail = self._observe()
         alive = c.alive[:, :A].copy()
-        done = terminated | truncated
         view = (obs, state, avail, alive)
-        batch = StepBatch.after_step(view, view, reward, terminated, truncated, won)
-        if done.any():
-            idx = np.flatnonzero(done)
-            c.reset(idx)
-            self.last_action[idx] = -1
-            n_obs, n_state, n_avail = self._observe(idx)
-            batch.obs = obs.copy()
-            batch.state = state.copy()
-            batch.avail = avail.copy()
-            batch.alive = alive.copy()
-            batch.obs[idx] = n_obs
-            batch.state[idx] = n_state
-            batch.avail[idx] = n_avail
-            batch.alive[idx] = c.alive[idx, :A]
+        batch = StepBatch.with_resets(view, reward, terminated, truncated, won, self._restart)
         self._avail = batch.avail
         return batch
+
+    def _restart(self, idx: np.ndarray) -> Observation:
+        if self.before_restart is not None:
+            self.before_restart(idx)
+        self.core.reset(idx)
+        self.last_action[idx] = -1
+        obs, state, avail = self._observe(idx)
+        return obs, state, avail, self.core.alive[idx, : self.map.n_agents]
 
 
 def make_batched(map_name: str, num_envs: int, seed: int, **options: Any) -> SkirmishBatchedEnv:

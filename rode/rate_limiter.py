@@ -1,14 +1,20 @@
 """Samples-per-insert rate limiting (the Reverb SampleToInsertRatio idea), counted in episodes.
 
-With target ratio rho, inserts I and sampled episodes S, ``diff = (I - min_size) * rho - S``
-is kept in [-error_buffer, +error_buffer] by blocking whichever side would leave that band: an
-insert waits while the learner is too far behind, a sample waits while actors are too far
-behind. The first ``min_size`` episodes (needed before any batch can be drawn) are not owed
-samples, as in Reverb. The learned policy then depends on rho, not on how many actors run.
+With target ratio rho, inserts I and sampled episodes S, the learner owes
+``diff = (I - min_size + 1) * rho - S`` samples: the episode that lets a first batch be drawn
+(the ``min_size``-th) is the first one owed any, as in the reference code's one batch per
+episode once the buffer holds a batch. The learned policy then depends on rho, not on how fast
+the actors run or how many there are.
 
-An insert is two steps: ``await_insert`` reserves a slot (so concurrent inserters cannot overshoot
-the band) and ``commit_insert`` makes it visible to samplers once the episode is in the buffer, so
-a sampler never counts an episode the buffer does not hold yet.
+Both wirings use this one class:
+- In one process (``rode.local_trainer``) nothing waits: the actor ``insert``s what it
+  collected and the learner draws batches while ``try_sample`` says one is owed
+  (``error_buffer=0``: the ratio is held exactly).
+- On Ray (``services.distributed``) actors and learner run concurrently and block: an insert
+  waits while the learner is more than ``error_buffer`` behind, a sample while the actors are.
+  There an insert is two steps: ``await_insert`` reserves a slot (so concurrent inserters cannot
+  overshoot the band) and ``commit_insert`` makes it visible to samplers once the episode is in
+  the buffer, so a sampler never counts an episode the buffer does not hold yet.
 """
 
 from __future__ import annotations
@@ -17,10 +23,22 @@ import threading
 
 
 class RateLimiter:
-    def __init__(self, samples_per_insert: float, batch_size: int, min_size: int) -> None:
-        """``samples_per_insert <= 0`` means unlimited: nobody ever waits on the ratio."""
+    def __init__(
+        self,
+        samples_per_insert: float,
+        batch_size: int,
+        min_size: int,
+        error_buffer: float | None = None,
+    ) -> None:
+        """``samples_per_insert <= 0`` means unlimited: nobody ever waits on the ratio.
+
+        ``error_buffer`` (default two batches or two episodes' samples, whichever is more) is
+        how far either side may run ahead of the ratio before it waits.
+        """
         self.rho, self.batch_size, self.min_size = samples_per_insert, batch_size, min_size
-        self.error_buffer = 2.0 * max(samples_per_insert, batch_size)
+        self.error_buffer = (
+            2.0 * max(samples_per_insert, batch_size) if error_buffer is None else error_buffer
+        )
         self.inserts = 0  # committed: their episodes are in the buffer
         self.reserved = 0  # granted by await_insert, not committed yet
         self.samples = 0
@@ -32,7 +50,7 @@ class RateLimiter:
         return self.rho <= 0
 
     def _diff(self, inserts: int) -> float:
-        return (inserts - self.min_size) * self.rho - self.samples
+        return (inserts - self.min_size + 1) * self.rho - self.samples
 
     def _can_insert(self) -> bool:
         claimed = self.inserts + self.reserved
@@ -46,6 +64,13 @@ class RateLimiter:
         if self.inserts < self.min_size:
             return False
         return self.unlimited or self._diff(self.inserts) - self.batch_size >= -self.error_buffer
+
+    def insert(self) -> None:
+        """One episode is in the buffer, without waiting (one process: the learner catches
+        up right after, by ``try_sample``)."""
+        with self._cond:
+            self.inserts += 1
+            self._cond.notify_all()
 
     def await_insert(self, timeout: float | None = None) -> bool:
         """Block until one episode may be inserted; reserves its slot. False on timeout or close.
@@ -78,9 +103,13 @@ class RateLimiter:
             self._cond.notify_all()
             return True
 
+    def try_sample(self) -> bool:
+        """Whether one batch is owed now (and if so, records it); never waits."""
+        return self.await_sample(timeout=0)
+
     def actual(self) -> float:
-        """Samples per insert so far, counting inserts after the first ``min_size``."""
-        return self.samples / max(1, self.inserts - self.min_size)
+        """Samples per insert so far, counting the inserts that were owed samples."""
+        return self.samples / max(1, self.inserts - self.min_size + 1)
 
     def close(self) -> None:
         with self._cond:

@@ -1,0 +1,258 @@
+"""The schedule of a training run, written once for both wirings.
+
+A run alternates "make progress" with the bookkeeping that the run's clock triggers. The clock is
+the learner's env steps (the lengths of the episodes it has taken in): the step budget, epsilon,
+t_e and every interval here read it.
+  - a greedy evaluation every ``eval_interval`` (it may run beside training; its results join
+    the rows once they are in);
+  - a metrics.jsonl row every ``log_interval``, and a progress line at least every
+    ``PROGRESS_SECONDS`` in between;
+  - the role fits into the run record (role_fits.jsonl, run.json) as they happen;
+  - a checkpoint every ``checkpoint_interval`` and when a stop is requested;
+  - at the budget a final evaluation and row, then a checkpoint and the plots.
+
+What "make progress" means is the ``LearnerHandle``'s business: one actor step and the updates
+it earned in one process (``rode.local_trainer``); a wait for rollout work on Ray
+(``services.distributed.driver``). Both report the same ``LearnerStats``, so both write the same
+rows, in the manner of Acme's one experiment loop over a local or a distributed learner.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import torch
+
+from rode.checkpoint import Checkpoint, CheckpointError
+from rode.config import Config
+from rode.envs.base import EnvSpec
+from rode.evaluation import EVAL_SEED_OFFSET
+from rode.learner import Learner
+from rode.reporting import RunRecord, append_row, run_metadata, say, write_run_plots
+
+CheckpointSink = Callable[[Checkpoint], str]
+PROGRESS_SECONDS = 10.0  # a progress line at least this often, between metrics rows
+
+
+@dataclass
+class Progress:
+    """The schedule's counters, checkpointed (document ``progress``) so ``--resume`` goes on."""
+
+    env_steps: int = 0
+    episodes: int = 0
+    next_eval: int = 0
+    next_log: int = 0
+    next_checkpoint: int = 0
+    restarts: int = 0  # rollout workers restarted (distributed runs)
+    last_test: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Clock:
+    """Where a run stands: cheap enough to read after every bit of progress."""
+
+    env_steps: int
+    episodes: int
+    role_space_version: int
+    restarts: int = 0
+
+
+@dataclass
+class LearnerStats:
+    """The learner's side of a metrics row; crosses the Ray boundary as it is."""
+
+    env_steps: int
+    episodes: int
+    learner_steps: int
+    epsilon: float
+    role_space_version: int
+    clustering_failures: int
+    # Means over the window since the last row: losses, training return and wins, role counts.
+    window: dict[str, Any] = field(default_factory=dict)
+    # What one wiring alone has: a distributed replay's size, samples per insert, restarts.
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def of(
+        cls,
+        learner: Learner,
+        env_steps: int,
+        episodes: int,
+        window: dict[str, Any] | None = None,
+        extra: dict[str, Any] | None = None,
+    ) -> LearnerStats:
+        """The counters of ``learner`` when it has taken in ``env_steps`` and ``episodes``."""
+        return cls(
+            env_steps,
+            episodes,
+            learner.updates,
+            learner.config.epsilon_at(env_steps),
+            learner.role_space_version,
+            learner.clustering_failures,
+            window or {},
+            extra or {},
+        )
+
+    def row(self) -> dict[str, Any]:
+        counters = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        del counters["window"], counters["extra"]
+        return {**counters, **self.extra, **self.window}
+
+
+class LearnerHandle(Protocol):
+    """The learner as the schedule sees it: in this process, or a Ray actor and its workers."""
+
+    def start(self) -> None: ...
+
+    def advance(self) -> Clock:
+        """Make some progress (collect, insert, update, fit roles when due)."""
+        ...
+
+    def stats(self, new_window: bool = False) -> LearnerStats:
+        """Counters and the current window's means; ``new_window`` starts the next window."""
+        ...
+
+    def action_repr(self) -> tuple[torch.Tensor, list[list[int]]]:
+        """The action representations and role action spaces in use."""
+        ...
+
+    def start_evaluation(self, episodes: int, seed: int) -> None: ...
+
+    def evaluation(self, wait: bool = False) -> dict[str, Any] | None:
+        """The results of the evaluation started last, once they are in (None before)."""
+        ...
+
+    def checkpoint(self) -> Checkpoint: ...
+
+    def restore(self, ckpt: Checkpoint, progress: Progress) -> None: ...
+
+    def stop(self) -> None:
+        """No more progress; checkpoints, evaluations and ``action_repr`` still answer."""
+        ...
+
+    def close(self) -> None: ...
+
+
+class TrainingLoop:
+    """One run: the handle, its schedule, and what the run writes (rows, record, checkpoints)."""
+
+    def __init__(
+        self,
+        config: Config,
+        spec: EnvSpec,
+        handle: LearnerHandle,
+        run_dir: str | Path,
+        name: str,
+        sink: CheckpointSink,
+        quiet: bool = False,
+    ) -> None:
+        self.config, self.spec, self.handle, self.sink = config, spec, handle, sink
+        self.run_dir, self.quiet = Path(run_dir), quiet
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.metrics_path = self.run_dir / "metrics.jsonl"
+        self.record = RunRecord(self.run_dir, name, config, spec)
+        self.progress = Progress(
+            next_log=config.log_interval, next_checkpoint=config.checkpoint_interval
+        )
+        self.last_checkpoint: str | None = None
+        self.stop_requested = False
+
+    def request_stop(self) -> None:
+        """End the run at its next step with a checkpoint (safe from a signal handler)."""
+        self.stop_requested = True
+
+    # -- checkpoints -------------------------------------------------------------------------
+
+    def restore(self, ckpt: Checkpoint) -> None:
+        # Distributed checkpoints before 0.2.0 named the progress document "driver".
+        doc = ckpt.documents.get("progress") or ckpt.documents.get("driver")
+        if doc is None:
+            raise CheckpointError("checkpoint has no progress document: not a training run's")
+        self.progress = Progress(**doc)
+        self.handle.restore(ckpt, self.progress)
+
+    def save(self) -> str:
+        stats = self.handle.stats()
+        ckpt = self.handle.checkpoint()
+        ckpt.metadata = run_metadata(
+            self.config,
+            self.spec,
+            stats.env_steps,
+            stats.learner_steps,
+            stats.role_space_version,
+            self.progress.last_test,
+        )
+        ckpt.documents["progress"] = dataclasses.asdict(self.progress)
+        self.last_checkpoint = self.sink(ckpt)
+        self.record.checkpoint_saved(self.last_checkpoint)
+        return self.last_checkpoint
+
+    # -- the schedule ------------------------------------------------------------------------
+
+    def _row(self, stats: LearnerStats, since: tuple[float, int]) -> dict[str, Any]:
+        """A metrics row: the learner's stats, the rate since ``since`` (time, env steps), and
+        the latest evaluation."""
+        rate = (stats.env_steps - since[1]) / max(time.perf_counter() - since[0], 1e-9)
+        return {**stats.row(), "steps_per_s": rate, **self.progress.last_test}
+
+    def _log(self, since: tuple[float, int]) -> dict[str, Any]:
+        row = self._row(self.handle.stats(new_window=True), since)
+        append_row(self.metrics_path, row)
+        self._say(row)
+        return row
+
+    def _say(self, row: dict[str, Any]) -> None:
+        if not self.quiet:
+            say(row, self.config.steps)
+
+    def run(self) -> dict[str, Any]:
+        cfg, p, handle = self.config, self.progress, self.handle
+        handle.start()
+        p.env_steps = handle.stats().env_steps
+        since = (time.perf_counter(), p.env_steps)  # the current window's start
+        last_said, evaluating = time.perf_counter(), False
+        row: dict[str, Any] = {}
+        while p.env_steps < cfg.steps and not self.stop_requested:
+            clock = handle.advance()
+            p.env_steps, p.episodes, p.restarts = clock.env_steps, clock.episodes, clock.restarts
+            if clock.role_space_version > self.record.fit_version:
+                self.record.role_fit(p.env_steps, clock.role_space_version, *handle.action_repr())
+            if p.env_steps >= cfg.steps:
+                break  # the budget's evaluation and row follow the loop
+            if p.env_steps >= p.next_eval and not evaluating:
+                handle.start_evaluation(cfg.eval_episodes, cfg.seed + EVAL_SEED_OFFSET)
+                evaluating, p.next_eval = True, p.next_eval + cfg.eval_interval
+            if evaluating and (result := handle.evaluation()) is not None:
+                p.last_test, evaluating = result, False
+            if p.env_steps >= p.next_log:
+                row = self._log(since)
+                now = time.perf_counter()
+                since, last_said = (now, p.env_steps), now
+                p.next_log += cfg.log_interval
+            elif time.perf_counter() - last_said > PROGRESS_SECONDS:
+                self._say(self._row(handle.stats(), since))
+                last_said = time.perf_counter()
+            if p.env_steps >= p.next_checkpoint:
+                self.save()
+                p.next_checkpoint += cfg.checkpoint_interval
+        handle.stop()
+        if not self.stop_requested:
+            handle.start_evaluation(cfg.eval_episodes, cfg.seed + EVAL_SEED_OFFSET)
+            p.last_test = handle.evaluation(wait=True) or {}
+            if p.env_steps >= p.next_eval:  # as a scheduled one would: a longer budget goes on
+                p.next_eval += cfg.eval_interval
+            row = self._log(since)
+            if p.env_steps >= p.next_log:
+                p.next_log += cfg.log_interval
+        self.save()
+        self.write_plots()
+        handle.close()
+        return row | {"stopped": self.stop_requested}
+
+    def write_plots(self) -> None:
+        write_run_plots(self.run_dir, self.config, self.spec, *self.handle.action_repr())
