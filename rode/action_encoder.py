@@ -37,7 +37,7 @@ class ActionEncoder(nn.Module):
 
     def representations(self) -> torch.Tensor:
         """z_a for every action, [n_actions, d]."""
-        return self.f_e(torch.eye(self.n_actions, device=self.f_e[0].weight.device))
+        return self.f_e(torch.eye(self.n_actions, device=next(self.f_e.parameters()).device))
 
     def other_actions(self, actions: torch.Tensor) -> torch.Tensor:
         """One-hot actions of the other agents, [..., n, (n-1)*A], without a Python loop."""

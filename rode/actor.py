@@ -41,7 +41,15 @@ class _Recorder:
         self.roles = np.zeros((b, steps, n), np.int64)
         self.reward = np.zeros((b, steps), np.float32)
 
-    def observe(self, rows: np.ndarray, t: np.ndarray, obs, state, avail, alive) -> None:
+    def observe(
+        self,
+        rows: np.ndarray,
+        t: np.ndarray,
+        obs: np.ndarray,
+        state: np.ndarray,
+        avail: np.ndarray,
+        alive: np.ndarray,
+    ) -> None:
         self.obs[rows, t] = obs
         self.state[rows, t] = state
         self.avail[rows, t] = avail
@@ -131,10 +139,10 @@ class Actor:
                 nb.final_avail[done],
                 nb.final_alive[done],
             )
-            for i in done:
+            for i in done.tolist():
                 ep = rec.episode(i, int(t[i]), bool(nb.terminated[i]), bool(nb.battle_won[i]))
                 ep.actor_id, ep.incarnation = self.actor_id, self.incarnation
-                ep.seq, ep.policy_version, ep.slot = self._seq, self.policy_version, int(i)
+                ep.seq, ep.policy_version, ep.slot = self._seq, self.policy_version, i
                 self._seq += 1
                 finished.append(ep)
             self._reset_rows(done)

@@ -2,6 +2,8 @@
 
 Nothing is ever pickled: tensors go to safetensors, everything else to JSON, and every blob's
 sha256 is checked on load so a truncated or altered file is refused instead of half-loaded.
+The manifest's ``format_version`` names the layout, so that a later layout is refused by name
+instead of being misread; manifests from before the field existed are version 1.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 FORMAT = "rode-checkpoint/1"
+FORMAT_VERSION = 1  # bump when the blob layout changes; _manifest refuses newer ones
 MANIFEST = "manifest.json"
 
 
@@ -57,7 +60,12 @@ def write_checkpoint(path: str | Path, ckpt: Checkpoint) -> dict[str, str]:
         for name, doc in ckpt.documents.items():
             (tmp / f"{name}.json").write_text(json.dumps(doc))
         blobs = {p.name: sha256_file(p) for p in sorted(tmp.iterdir())}
-        manifest = {"format": FORMAT, "metadata": ckpt.metadata, "blobs": blobs}
+        manifest = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "metadata": ckpt.metadata,
+            "blobs": blobs,
+        }
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1))
         for p in tmp.iterdir():
             with p.open("rb") as f:
@@ -95,6 +103,14 @@ def _manifest(path: Path) -> dict[str, Any]:
         raise CheckpointError(f"{path}/{MANIFEST}: corrupt JSON ({exc.msg})") from None
     if manifest.get("format") != FORMAT:
         raise CheckpointError(f"{path}: unknown checkpoint format {manifest.get('format')!r}")
+    version = manifest.get("format_version", 1)
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise CheckpointError(f"{path}: unknown checkpoint format_version {version!r}")
+    if version > FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path}: checkpoint format_version {version} is newer than this rode reads "
+            f"({FORMAT_VERSION}); upgrade rode to load it"
+        )
     return manifest
 
 

@@ -11,6 +11,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
 from matplotlib.ticker import EngFormatter
 
 from rode.analysis import pca_2d, role_shares, target_type
@@ -33,7 +35,7 @@ def _series(rows: list[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
     )
 
 
-def _steps_axis(ax: plt.Axes) -> None:
+def _steps_axis(ax: Axes) -> None:
     """Env steps as 200k and 1M: plain integers run together once a run passes 100K."""
     ax.set_xlabel("env steps")
     ax.xaxis.set_major_formatter(EngFormatter(sep=""))
@@ -63,7 +65,7 @@ def plot_learning_curves(rows: list[dict], out: str | Path, title: str = "") -> 
     plt.close(fig)
 
 
-def _draw_role_usage(ax: plt.Axes, x: np.ndarray, shares: np.ndarray) -> None:
+def _draw_role_usage(ax: Axes, x: np.ndarray, shares: np.ndarray) -> None:
     ax.stackplot(x, shares.T, labels=[f"role {j}" for j in range(shares.shape[1])])
     _steps_axis(ax)
     ax.set_ylabel("share of selections")
@@ -104,7 +106,7 @@ def _colours(keys: list[str]) -> dict[str, Any]:
     return {k: plt.get_cmap("tab10")(i % 10) for i, k in enumerate(keys)}
 
 
-def _panel_grid(n: int, width: float, height: float) -> tuple[Any, list[plt.Axes]]:
+def _panel_grid(n: int, width: float, height: float) -> tuple[Figure, list[Axes]]:
     """n panels, at most three per row."""
     cols = min(n, 3)
     rows = -(-n // cols)

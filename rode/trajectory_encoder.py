@@ -21,10 +21,8 @@ class TrajectoryEncoder(nn.Module):
 
     def step(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
         """One timestep for [N, input_dim] inputs and [N, hidden] state."""
-        g = self.gru
-        return torch.gru_cell(
-            F.relu(self.fc(x)), h, g.weight_ih_l0, g.weight_hh_l0, g.bias_ih_l0, g.bias_hh_l0
-        )
+        w_ih, w_hh, b_ih, b_hh = self.gru.all_weights[0]
+        return torch.gru_cell(F.relu(self.fc(x)), h, w_ih, w_hh, b_ih, b_hh)
 
     def unroll(self, x: torch.Tensor) -> torch.Tensor:
         """The whole sequence [N, T, input_dim] from a zero state, to [N, T, hidden]."""

@@ -11,12 +11,14 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+import rode
 from services.commands import COMMANDS
 from services.errors import RunFailed, UsageError
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rode", description="RODE role-based MARL training")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {rode.__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     for module in COMMANDS:
         module.register(sub)

@@ -1,20 +1,33 @@
-"""Checkpoint round trip (identical Q-values) and refusal of truncated or altered files."""
+"""Checkpoint round trip (identical Q-values), refusal of truncated or altered files, and the
+manifest's format_version: older manifests load, newer ones are refused by name."""
 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
 
 from rode.actor import Actor, run_episodes
-from rode.checkpoint import CheckpointError, read_checkpoint, write_checkpoint
-from rode.config import Config
-from rode.envs.registry import make_env, map_preset
+from rode.checkpoint import (
+    FORMAT_VERSION,
+    Checkpoint,
+    CheckpointError,
+    read_checkpoint,
+    read_metadata,
+    verify_checkpoint,
+    write_checkpoint,
+)
+from rode.config import Config, map_preset
+from rode.envs.registry import make_env
 from rode.episode_buffer import Batch, collate
-from rode.learner import Learner, unroll
+from rode.learner import Learner
 from rode.networks import RodeNetworks, one_hot_last_actions
+from rode.packing import unroll
+from services.cli import main
 
 NAME = "toy/rendezvous"
 Trained = tuple[Learner, Batch, Config]
@@ -116,3 +129,55 @@ def test_missing_or_corrupt_manifest_is_refused(trained: Trained, tmp_path: Path
     (path / "manifest.json").unlink()
     with pytest.raises(CheckpointError, match="not a checkpoint"):
         read_checkpoint(path)
+
+
+def small_checkpoint(path: Path) -> dict[str, Any]:
+    """A one-tensor checkpoint on disk (no training needed); its manifest, to edit."""
+    write_checkpoint(path, Checkpoint({"map": NAME}, {"networks": {"w": torch.arange(3.0)}}))
+    return json.loads((path / "manifest.json").read_text())
+
+
+def test_format_version_round_trips(tmp_path: Path) -> None:
+    path = tmp_path / "ckpt"
+    manifest = small_checkpoint(path)
+    assert manifest["format_version"] == FORMAT_VERSION == 1
+    write_checkpoint(tmp_path / "again", read_checkpoint(path))
+    assert json.loads((tmp_path / "again" / "manifest.json").read_text()) == manifest
+
+
+def test_manifest_without_format_version_loads_as_version_1(tmp_path: Path) -> None:
+    """Checkpoints written before the field existed (benchmarks/queue/*/resume/) still load."""
+    path = tmp_path / "ckpt"
+    manifest = small_checkpoint(path)
+    del manifest["format_version"]
+    (path / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    assert read_metadata(path) == {"map": NAME}
+    assert verify_checkpoint(path) == []
+    assert torch.equal(read_checkpoint(path).tensors["networks"]["w"], torch.arange(3.0))
+
+
+@pytest.mark.parametrize(
+    ("version", "message"),
+    [
+        (
+            FORMAT_VERSION + 1,
+            rf"checkpoint format_version {FORMAT_VERSION + 1} is newer .* \({FORMAT_VERSION}\)",
+        ),
+        (0, "unknown checkpoint format_version 0"),
+        ("1", "unknown checkpoint format_version '1'"),
+        (True, "unknown checkpoint format_version True"),
+    ],
+)
+def test_newer_or_unknown_format_version_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], version: object, message: str
+) -> None:
+    path = tmp_path / "ckpt"
+    manifest = small_checkpoint(path)
+    manifest["format_version"] = version
+    (path / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    for load in (read_checkpoint, read_metadata, verify_checkpoint):
+        with pytest.raises(CheckpointError, match=f"^{re.escape(str(path))}: {message}"):
+            load(path)
+    assert main(["eval", str(path)]) == 2  # the CLI's usage error: one line on stderr
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and re.search(message, err) and str(path) in err

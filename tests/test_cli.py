@@ -96,6 +96,19 @@ def test_bad_input_in_process(
     _check_one_line(code, capsys.readouterr().err, named)
 
 
+def test_version_is_the_installed_release(capsys: pytest.CaptureFixture[str]) -> None:
+    from importlib.metadata import version
+
+    import rode
+    from services.cli import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0
+    assert rode.__version__ == version("rode")
+    assert capsys.readouterr().out == f"rode {version('rode')}\n"
+
+
 def test_train_then_eval(tmp_path: Path) -> None:
     train = rode(
         *train_args(tmp_path, "--map", "toy/rendezvous", "--steps", "2000", "--name", "ref"),

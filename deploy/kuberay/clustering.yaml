@@ -29,7 +29,7 @@ spec:
       terminationGracePeriodSeconds: 15  # the server drains in-flight fits for --grace 5 s
       containers:
         - name: clustering
-          image: rode:0.1.0
+          image: rode:0.2.0
           imagePullPolicy: IfNotPresent
           args: ["serve-clustering", "--host", "0.0.0.0", "--port", "50051", "--metrics-port", "9102", "--workers", "2"]
           ports:

@@ -31,7 +31,7 @@ spec:
           runAsNonRoot: true
         containers:
           - name: ray-head
-            image: rode:0.1.0  # built from deploy/docker/Dockerfile; push it and put your registry path here
+            image: rode:0.2.0  # built from deploy/docker/Dockerfile; push it and put your registry path here
             imagePullPolicy: IfNotPresent
             env:
               - name: RAY_USAGE_STATS_ENABLED
@@ -71,7 +71,7 @@ spec:
             runAsNonRoot: true
           containers:
             - name: ray-worker
-              image: rode:0.1.0
+              image: rode:0.2.0
               imagePullPolicy: IfNotPresent
               env:
                 - name: RAY_USAGE_STATS_ENABLED

@@ -21,7 +21,7 @@ spec:
       restartPolicy: Never
       containers:
         - name: ray-job-submitter
-          image: rode:0.1.0
+          image: rode:0.2.0
           imagePullPolicy: IfNotPresent
   rayClusterSpec:
     rayVersion: "2.60.0"
@@ -42,7 +42,7 @@ spec:
             runAsNonRoot: true
           containers:
             - name: ray-head
-              image: rode:0.1.0
+              image: rode:0.2.0
               imagePullPolicy: IfNotPresent
               env:
                 - {name: RAY_USAGE_STATS_ENABLED, value: "0"}
@@ -81,7 +81,7 @@ spec:
               runAsNonRoot: true
             containers:
               - name: ray-worker
-                image: rode:0.1.0
+                image: rode:0.2.0
                 imagePullPolicy: IfNotPresent
                 env:
                   - {name: RAY_USAGE_STATS_ENABLED, value: "0"}

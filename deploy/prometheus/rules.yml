@@ -61,7 +61,7 @@ groups:
         # Greedy Q_tot above the discounted return that followed, averaged over the steps of
         # the evaluation episodes (rode eval --values). Checkpoints that had learned sat at
         # -2.4 to +0.6; runs that did not learn at +2.8 to +15, the worst (RODE on 6h_vs_8z)
-        # above 10 for hours (README, Results). 10 flags only those.
+        # above 10 for hours (benchmarks/results/REPORT.md, value estimates). 10 flags only those.
         expr: max by (run) (ray_rode_test_overestimate) > 10
         for: 30m
         labels:

@@ -59,7 +59,8 @@ def check_health(
     """The ``grpc.health.v1`` status name of ``service`` (``""`` for the whole server)."""
     with make_channel(address, tls_ca) as channel:
         stub = health_pb2_grpc.HealthStub(channel)
-        reply = stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=timeout_s)
+        request = health_pb2.HealthCheckRequest(service=service)
+        reply = stub.Check(request, timeout=timeout_s)  # type: ignore[attr-defined]  # set in __init__
     return health_pb2.HealthCheckResponse.ServingStatus.Name(reply.status)
 
 

@@ -12,7 +12,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-from types import ModuleType
+from typing import Any
 
 HERE = Path(__file__).resolve().parent
 PROTO = HERE / "clustering.proto"
@@ -81,7 +81,9 @@ def ensure_generated() -> None:
             _generate()
 
 
-def _load() -> tuple[ModuleType, ModuleType]:
+def _load() -> tuple[Any, Any]:
+    """The generated modules, typed Any: they exist only once this runs, so a type checker
+    cannot see their classes (the servicer subclasses one)."""
     ensure_generated()
     from services.clustering.generated import clustering_pb2, clustering_pb2_grpc
 

@@ -134,7 +134,8 @@ class WorkerPool:
         still_wanted: Callable[[], bool],
     ) -> RoleFit:
         """Fit in a worker; ``time_left`` is seconds to the deadline (None: none)."""
-        deadline = None if time_left() is None else time.monotonic() + time_left()
+        left = time_left()
+        deadline = None if left is None else time.monotonic() + left
         while True:
             try:
                 worker = self._idle.get(timeout=0.05)

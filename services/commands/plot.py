@@ -30,7 +30,7 @@ from rode.analysis import (
     series,
 )
 from rode.checkpoint import CheckpointError
-from rode.config import Config, ConfigError, apply
+from rode.config import Algo, Config, ConfigError, apply
 from rode.envs.registry import UnknownEnvError, make_env, skirmish_map_name
 from rode.envs.skirmish import SkirmishBatchedEnv, render_episode
 from rode.envs.skirmish.render import Frame, snapshot
@@ -193,8 +193,8 @@ def action_representations(runs: list[Run], fit: str) -> list[dict[str, Any]]:
                 "labels": labels,
                 "role_action_spaces": row["role_action_spaces"],
                 "xy": np.round(pca_2d(z), 5).tolist(),
-                "ari": attack_type_ari(z, labels),
-                "moves_attacks_ari": moves_attacks_ari(z, labels),
+                "ari": attack_type_ari(row["action_repr"], labels),
+                "moves_attacks_ari": moves_attacks_ari(row["action_repr"], labels),
             }
         )
     return entries
@@ -210,7 +210,7 @@ def role_usage(runs: list[Run]) -> list[dict[str, Any]]:
     entries = []
     for r in runs:
         steps, shares = role_shares(r.rows)
-        if r.info["algo"] == "rode" and len(steps):
+        if r.info["algo"] == Algo.RODE and len(steps):
             entries.append(
                 {
                     "name": r.name,
@@ -234,17 +234,11 @@ def play_episode(
     """One greedy episode on a 1-env skirmish batch: a frame per step plus the episode.
 
     The env starts a finished battle over inside ``step``, so the terminal frame is taken
-    in that restart, just before the battle is reset; frames then match ``episode.roles``.
+    just before that restart; frames then match ``episode.roles``.
     """
     actor = Actor(env, networks, role_interval, seed)
     frames = [snapshot(env)]
-    restart = env.core.reset
-
-    def keep_final(idx: np.ndarray) -> None:
-        frames.append(snapshot(env))
-        restart(idx)
-
-    env.core.reset = keep_final
+    env.before_restart = lambda idx: frames.append(snapshot(env))
     while not (done := actor.step(0.0)):
         frames.append(snapshot(env))
     return frames, done[0]
@@ -254,7 +248,7 @@ def render_runs(runs: list[Run], out: Path, registry: str, artifacts: str | None
     """Frames, GIF and episode.json per RODE run with a checkpoint, allies coloured by role."""
     for r in runs:
         ref = r.info.get("checkpoint")
-        if r.info["algo"] != "rode" or not ref:
+        if r.info["algo"] != Algo.RODE or not ref:
             continue
         if skirmish_map_name(r.info["map"]) is None:
             _note(f"{r.path}: {r.info['map']} is not a skirmish map, nothing rendered")
@@ -266,6 +260,7 @@ def render_runs(runs: list[Run], out: Path, registry: str, artifacts: str | None
             env = make_env(r.info["map"], 1, seed, **config.env_options())
         except (CheckpointError, RegistryError, ConfigError, UnknownEnvError) as exc:
             raise UsageError(f"{r.path}: checkpoint {ref}: {exc}") from None
+        assert isinstance(env, SkirmishBatchedEnv)  # a skirmish map: checked above
         try:
             networks = RodeNetworks(env.spec, config)
             try:
@@ -318,8 +313,8 @@ def run(args: argparse.Namespace) -> int:
 
     usage = role_usage(runs)
     if usage:
-        panels = [(e["name"], np.array(e["steps"]), np.array(e["shares"])) for e in usage]
-        plot_role_usage_runs(panels, out / "role_usage.png")
+        runs_shares = [(e["name"], np.array(e["steps"]), np.array(e["shares"])) for e in usage]
+        plot_role_usage_runs(runs_shares, out / "role_usage.png")
         print(out / "role_usage.png")
         _write_json(out / "role_usage.json", {"runs": usage})
 

@@ -7,6 +7,7 @@ leaves only unindexed blobs, never a half-registered version; a failed commit de
 
 from __future__ import annotations
 
+import builtins
 import re
 import time
 from abc import ABC, abstractmethod
@@ -209,7 +210,7 @@ class Registry:
         out.sort(key=lambda r: r["created"], reverse=True)
         return out
 
-    def verify(self, ref: str) -> list[str]:
+    def verify(self, ref: str) -> builtins.list[str]:  # ``list`` here is the method above
         """Every problem with the version's blobs, one line each naming the blob; [] if sound."""
         rec = self._record(ref)
         problems, manifest = self.artifacts.verify(rec["key"])

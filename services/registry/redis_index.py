@@ -11,7 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 from collections.abc import Iterator, Sequence
-from typing import Any
+from typing import Any, cast
 from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
 import redis
@@ -38,7 +38,7 @@ class RedisIndex(Index):
         try:
             self.r = redis.Redis.from_url(
                 url,
-                decode_responses=True,
+                decode_responses=True,  # every reply is str: the casts below say so to mypy
                 socket_timeout=timeout_s,
                 socket_connect_timeout=timeout_s,
             )
@@ -97,11 +97,13 @@ class RedisIndex(Index):
 
     def aliases(self, name: str) -> dict[str, int]:
         with self._errors():
-            return {a: int(v) for a, v in self.r.hgetall(self._k("aliases", name)).items()}
+            raw = cast("dict[str, str]", self.r.hgetall(self._k("aliases", name)))
+        return {a: int(v) for a, v in raw.items()}
 
     def names(self) -> list[str]:
         with self._errors():
-            return sorted(self.r.smembers(self._k("names")))
+            names = cast("set[str]", self.r.smembers(self._k("names")))
+        return sorted(names)
 
     def set_alias(self, name: str, alias: str, version: int) -> None:
         versions, alias_key = self._k("versions", name), self._k("aliases", name)
@@ -118,13 +120,16 @@ class RedisIndex(Index):
     def remove_unaliased(self, name: str, versions: Sequence[int]) -> list[int]:
         versions_key, alias_key = self._k("versions", name), self._k("aliases", name)
 
-        def txn(pipe: Any) -> list[int]:
+        doomed: list[int] = []
+
+        def txn(pipe: Any) -> None:
+            """Runs again after a WATCH conflict, so ``doomed`` is refilled, not appended to."""
             pinned = {int(v) for v in pipe.hvals(alias_key)}
-            doomed = [v for v in versions if v not in pinned]
+            doomed[:] = [v for v in versions if v not in pinned]
             pipe.multi()
             if doomed:
                 pipe.hdel(versions_key, *map(str, doomed))
-            return doomed
 
         with self._errors():
-            return self.r.transaction(txn, alias_key, value_from_callable=True)
+            self.r.transaction(txn, alias_key)
+        return doomed

@@ -346,7 +346,7 @@ class Battles:
         dy = y[:, iu] - y[:, ju]
         d2 = dx * dx + dy * dy
         b, p = np.nonzero(d2 < self.pair_sep2)
-        push = np.zeros((self.B * self.N, 2))
+        flat = np.zeros((self.B * self.N, 2))
         if b.size:
             dxp, dyp = dx[b, p], dy[b, p]
             d = np.sqrt(d2[b, p]) + 1e-9
@@ -354,9 +354,9 @@ class Battles:
             fx, fy = f * dxp, f * dyp
             gi, gj = b * self.N + iu[p], b * self.N + ju[p]
             size = self.B * self.N
-            push[:, 0] = np.bincount(gi, fx, size) - np.bincount(gj, fx, size)
-            push[:, 1] = np.bincount(gi, fy, size) - np.bincount(gj, fy, size)
-        push = push.reshape(self.B, self.N, 2)
+            flat[:, 0] = np.bincount(gi, fx, size) - np.bincount(gj, fx, size)
+            flat[:, 1] = np.bincount(gi, fy, size) - np.bincount(gj, fy, size)
+        push = flat.reshape(self.B, self.N, 2)
         # Cap the shove so a crowd can never pop a unit across a one-cell wall.
         norm = np.sqrt(push[..., 0] ** 2 + push[..., 1] ** 2)
         scale = np.minimum(1.0, MAX_PUSH / np.maximum(norm, 1e-9)) * self.mobile[None, :]
