@@ -4,11 +4,13 @@ the run record (run.json, role_fits.jsonl) and the PNG figures written next to t
 
 from __future__ import annotations
 
+import atexit
+import datetime
 import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -22,6 +24,9 @@ from rode.plots import (
     plot_role_usage,
     read_metrics,
 )
+
+if TYPE_CHECKING:
+    from rich.console import Console
 
 
 def summarize(episodes: list[Episode]) -> dict[str, float]:
@@ -61,8 +66,76 @@ def progress_line(row: dict[str, Any], total_steps: int) -> str:
     return " | ".join(parts)
 
 
+def bar_text(row: dict[str, Any], total_steps: int) -> str:
+    """The terminal bar's text: budget, ETA at the current rate, and the wins that matter."""
+    rate = row["steps_per_s"]
+    left = max(total_steps - row["env_steps"], 0)
+    eta = str(datetime.timedelta(seconds=round(left / rate))) if rate > 0 else "-"
+    if "battle_won_mean" in row:
+        train = f"win {row['battle_won_mean']:.2f}"
+    elif "return_mean" in row:
+        train = f"return {row['return_mean']:.3f}"
+    else:
+        train = "win -"
+    test = row.get("test_battle_won_mean")
+    parts = [
+        f"{row['env_steps']:,d}/{total_steps:,d} steps",
+        f"ETA {eta}",
+        f"{rate:.0f} steps/s",
+        train,
+        f"test win {test:.2f}" if test is not None else "test win -",
+    ]
+    return " | ".join(parts)
+
+
+class TerminalProgress:
+    """A rich progress bar on stderr, redrawn at each ``say``.
+
+    rich is imported here only, so runs without a terminal never load it. Other prints to
+    stderr appear above the bar; stdout is left alone (``rode train`` prints its summary there).
+    """
+
+    def __init__(self, total_steps: int, console: Console | None = None) -> None:
+        from rich.console import Console
+        from rich.progress import BarColumn, Progress, TextColumn
+
+        self.progress = Progress(
+            BarColumn(),
+            TextColumn("{task.fields[text]}"),
+            console=console or Console(stderr=True),
+            auto_refresh=False,
+            redirect_stdout=False,
+        )
+        self.task = self.progress.add_task("train", total=total_steps, text="")
+        self.finished = False
+        self.progress.start()
+        atexit.register(self.stop)  # a run stopped early still gets its cursor back
+
+    def update(self, row: dict[str, Any], total_steps: int) -> None:
+        text = bar_text(row, total_steps)
+        self.progress.update(self.task, completed=row["env_steps"], total=total_steps, text=text)
+        self.progress.refresh()
+        if row["env_steps"] >= total_steps:
+            self.stop()
+
+    def stop(self) -> None:
+        if not self.finished:
+            self.finished = True
+            self.progress.stop()
+
+
+_terminal: TerminalProgress | None = None
+
+
 def say(row: dict[str, Any], total_steps: int) -> None:
-    print(progress_line(row, total_steps), file=sys.stderr, flush=True)
+    """A bar on a terminal; elsewhere (CI, ``ray job logs``, files) one plain line per call."""
+    global _terminal
+    if not sys.stderr.isatty():
+        print(progress_line(row, total_steps), file=sys.stderr, flush=True)
+        return
+    if _terminal is None or _terminal.finished:
+        _terminal = TerminalProgress(total_steps)
+    _terminal.update(row, total_steps)
 
 
 ROW_FILES = ("metrics.jsonl", "role_fits.jsonl")  # one JSON row per line, each with env_steps

@@ -1,8 +1,10 @@
 """The ``rode`` command line.
 
 Each subcommand lives in its own module under ``services/commands/`` with a ``register``
-function that adds its parser and sets ``func``. Bad input raises ``UsageError`` (or a
-``ValueError`` subclass the command declares) and becomes one line on stderr with exit code 2.
+function that adds its parser and sets ``func``; ``register`` loads nothing heavy (torch, Ray,
+sklearn, matplotlib, gRPC load in the command's ``run``), so help screens answer at once. Bad
+input raises ``UsageError`` (or a ``ValueError`` subclass the command declares) and becomes one
+line on stderr with exit code 2.
 """
 
 from __future__ import annotations
@@ -12,8 +14,10 @@ import sys
 from collections.abc import Sequence
 
 import rode
-from services.commands import COMMANDS
+from services.commands import bench, eval, maps, plot, registry, serve_clustering, train
 from services.errors import RunFailed, UsageError
+
+COMMANDS = (train, eval, maps, bench, registry, serve_clustering, plot)  # as `rode --help` lists
 
 
 def build_parser() -> argparse.ArgumentParser:

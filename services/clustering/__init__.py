@@ -7,12 +7,17 @@ code is generated only when ``services.clustering.proto`` is first imported.
 
 from __future__ import annotations
 
-from rode.role_action_spaces import Clusterer, LocalClusterer
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rode.role_action_spaces import Clusterer
 
 
 def make_clusterer(address: str | None) -> Clusterer:
     """A gRPC client of the service at ``address`` (host:port), else fitting in this process."""
     if not address:
+        from rode.role_action_spaces import LocalClusterer  # sklearn: only to fit in process
+
         return LocalClusterer()
     from services.clustering.client import GrpcClusterer
 

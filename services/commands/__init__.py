@@ -1,5 +1,4 @@
-"""Subcommands of the ``rode`` CLI: one module each, each with ``register(subparsers)``."""
+"""Subcommands of the ``rode`` CLI: one module each, each with ``register(subparsers)``.
 
-from services.commands import bench, eval, maps, plot, registry, serve_clustering, train
-
-COMMANDS = [train, eval, maps, bench, registry, serve_clustering, plot]
+``services/cli.py`` lists them; importing one (``services.commands.train``) loads no other.
+"""

@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 
-import torch
-
 from rode.config import Algo, ConfigError, build_config, map_preset, parse_sets
 from rode.envs.base import EnvSpec
 from rode.envs.registry import UnknownEnvError, make_env
@@ -75,6 +73,8 @@ def _lengths(text: str | None, t: int) -> list[int] | None:
 
 
 def run_learner(args: argparse.Namespace) -> int:
+    import torch
+
     from services.bench.learner import bench_learner
 
     if args.threads:

@@ -8,17 +8,10 @@ from __future__ import annotations
 import argparse
 import json
 
-from rode.checkpoint import CheckpointError
 from rode.config import Config, ConfigError, apply
 from rode.envs.registry import UnknownEnvError, env_spec
-from rode.evaluation import play
-from rode.networks import RodeNetworks
-from rode.reporting import summarize
-from rode.transfer import TransferError, saved_spec, transfer_networks
-from rode.value_estimates import value_estimates
 from services.commands.train import DEFAULT_REGISTRY
 from services.errors import UsageError
-from services.registry import RegistryError, load_checkpoint
 
 # Sizes that fix the network shapes; a map that differs in any needs a transfer.
 SIZE_KEYS = ("n_agents", "obs_dim", "state_dim", "n_actions")
@@ -42,6 +35,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # torch loads here, not at import: `rode --help` and `rode eval --help` stay fast
+    from rode.checkpoint import CheckpointError
+    from rode.evaluation import play
+    from rode.networks import RodeNetworks
+    from rode.reporting import summarize
+    from rode.transfer import TransferError, saved_spec, transfer_networks
+    from rode.value_estimates import value_estimates
+    from services.registry import RegistryError, load_checkpoint
+
     if args.episodes <= 0:
         raise UsageError(f"--episodes must be positive, got {args.episodes}")
     try:

@@ -15,11 +15,10 @@ import sys
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from rode.actor import Actor
 from rode.analysis import (
     attack_type_ari,
     curve_labels,
@@ -29,17 +28,16 @@ from rode.analysis import (
     seed_band,
     series,
 )
-from rode.checkpoint import CheckpointError
 from rode.config import Algo, Config, ConfigError, apply
 from rode.envs.registry import UnknownEnvError, make_env, skirmish_map_name
 from rode.envs.skirmish import SkirmishBatchedEnv, render_episode
 from rode.envs.skirmish.render import Frame, snapshot
-from rode.episode_buffer import Episode
-from rode.networks import RodeNetworks
-from rode.plots import plot_action_panels, plot_role_usage_runs, plot_seed_curves
 from services.commands.train import DEFAULT_REGISTRY
 from services.errors import UsageError
-from services.registry import RegistryError, load_checkpoint
+
+if TYPE_CHECKING:  # torch and matplotlib load in the functions that use them: --help stays fast
+    from rode.episode_buffer import Episode
+    from rode.networks import RodeNetworks
 
 METRIC = "test_battle_won_mean"
 RUN_KEYS = ("map", "algo", "config")
@@ -236,6 +234,8 @@ def play_episode(
     The env starts a finished battle over inside ``step``, so the terminal frame is taken
     just before that restart; frames then match ``episode.roles``.
     """
+    from rode.actor import Actor
+
     actor = Actor(env, networks, role_interval, seed)
     frames = [snapshot(env)]
     env.before_restart = lambda idx: frames.append(snapshot(env))
@@ -246,6 +246,10 @@ def play_episode(
 
 def render_runs(runs: list[Run], out: Path, registry: str, artifacts: str | None) -> None:
     """Frames, GIF and episode.json per RODE run with a checkpoint, allies coloured by role."""
+    from rode.checkpoint import CheckpointError
+    from rode.networks import RodeNetworks
+    from services.registry import RegistryError, load_checkpoint
+
     for r in runs:
         ref = r.info.get("checkpoint")
         if r.info["algo"] != Algo.RODE or not ref:
@@ -291,6 +295,8 @@ def render_runs(runs: list[Run], out: Path, registry: str, artifacts: str | None
 
 
 def run(args: argparse.Namespace) -> int:
+    from rode.plots import plot_action_panels, plot_role_usage_runs, plot_seed_curves
+
     runs = [load_run(Path(p)) for p in args.run_dirs]
     labels = run_labels(runs, parse_labels(args.label))
     out = Path(args.out) if args.out else runs[0].path if len(runs) == 1 else Path("runs/plots")

@@ -17,7 +17,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from rode.checkpoint import Checkpoint, CheckpointError
 from rode.config import (
     Ablation,
     Algo,
@@ -28,21 +27,15 @@ from rode.config import (
     parse_sets,
 )
 from rode.envs.registry import UnknownEnvError
-from rode.local_trainer import LocalTrainer
-from rode.reporting import rotate_run_files, trim_run_files
-from rode.training_loop import TrainingLoop
-from services.clustering import make_clusterer
-from services.distributed.driver import (
-    DistributedOptions,
-    DistributedTrainer,
-    connect_ray,
-    default_actors,
-)
 from services.errors import UsageError
-from services.registry import RegistryError, load_checkpoint, open_registry
 
-if TYPE_CHECKING:  # the server module generates protobuf code on import; --local needs none
+# torch, sklearn and ray load in run(), not here, so `rode --help` takes no seconds; the
+# clustering server generates protobuf code on import, and --local needs none.
+if TYPE_CHECKING:
+    from rode.checkpoint import Checkpoint
+    from rode.training_loop import TrainingLoop
     from services.clustering.server import ClusteringServer
+    from services.distributed.driver import DistributedTrainer
 
 DEFAULT_REGISTRY = "file://runs/registry"
 DEFAULT_MAP = "3m"
@@ -117,6 +110,12 @@ def _clustering_address(spec: str) -> tuple[str | None, ClusteringServer | None]
 
 
 def run(args: argparse.Namespace) -> int:
+    from rode.checkpoint import CheckpointError
+    from rode.local_trainer import LocalTrainer
+    from rode.reporting import rotate_run_files, trim_run_files
+    from services.clustering import make_clusterer
+    from services.registry import RegistryError, load_checkpoint, open_registry
+
     if args.actors is not None and args.actors <= 0:
         raise UsageError(f"--actors must be positive, got {args.actors}")
     try:
@@ -203,7 +202,15 @@ def _distributed(
     clustering: str | None,
     save: Callable[[Checkpoint], str],
 ) -> DistributedTrainer:
-    import ray
+    from services.distributed.driver import (
+        DistributedOptions,
+        DistributedTrainer,
+        connect_ray,
+        default_actors,
+    )
+
+    # isort: split
+    import ray  # after services.distributed, which sets RAY_AUTH_MODE for ray's import
 
     connect_ray(args.ray_address, args.metrics_export_port)
     gpus = 1.0 if ray.cluster_resources().get("GPU", 0) >= 1 else 0.0
