@@ -176,3 +176,24 @@ def test_unknown_pettingzoo_module() -> None:
         make_env("no_such_pkg/env_v0", 1, seed=0)
     with pytest.raises(UnknownEnvError, match="not_a_map"):
         make_env("not_a_map", 1, seed=0)
+
+
+def test_env_kwargs_in_the_name_reach_the_env() -> None:
+    """``NAME:key=value,...`` passes parallel_env arguments (it used to be dropped silently)."""
+    short = make_env("mpe2/simple_spread_v4:max_cycles=7,N=2", 1, seed=0)
+    assert short.spec.episode_limit == 7 and short.spec.n_agents == 2
+    default = make_env("mpe2/simple_spread_v4", 1, seed=0)
+    assert default.spec.episode_limit == 25 and default.spec.n_agents == 3
+
+
+@pytest.mark.parametrize(
+    ("name", "named"),
+    [
+        ("mpe2/simple_spread_v4:max_cycles", "'max_cycles' is not key=value"),
+        ("mpe2/simple_spread_v4:=3", "'=3' is not key=value"),
+        ("mpe2/simple_spread_v4:no_such_option=1", "no_such_option"),
+    ],
+)
+def test_malformed_or_unknown_env_kwargs_are_refused(name: str, named: str) -> None:
+    with pytest.raises(UnknownEnvError, match=named):
+        make_env(name, 1, seed=0)

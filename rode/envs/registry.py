@@ -4,12 +4,14 @@
 config beyond those names (``rode.config.map_preset`` layers them).
 
 Names: a built-in skirmish map (``3m``, ``corridor``, or ``skirmish/3m-v0``), a built-in toy task
-(``toy/...``), or a PettingZoo module path such as ``mpe2/simple_spread_v4``.
+(``toy/...``), or a PettingZoo module path such as ``mpe2/simple_spread_v4``, optionally with
+``parallel_env`` arguments: ``mpe2/simple_reference_v3:max_cycles=50,continuous_actions=false``.
 """
 
 from __future__ import annotations
 
 import importlib
+import json
 from typing import Any
 
 from rode.envs.base import BatchedEnv, EnvSpec
@@ -43,14 +45,38 @@ def make_env(name: str, num_envs: int, seed: int, **options: Any) -> BatchedEnv:
         return toy.make_batched(name, num_envs, seed, **options)
     from rode.envs.pettingzoo_adapter import PettingZooBatchedEnv
 
-    module_path, _, _ = name.partition(":")
+    module_path, _, suffix = name.partition(":")
+    kwargs = env_kwargs(name, suffix)
     try:
         module = importlib.import_module(module_path.replace("/", "."))
     except ImportError as exc:
         raise UnknownEnvError(f"unknown env {name!r}: cannot import {module_path}") from exc
     if not hasattr(module, "parallel_env"):
         raise UnknownEnvError(f"unknown env {name!r}: {module_path} has no parallel_env()")
-    return PettingZooBatchedEnv(module.parallel_env, num_envs, seed, name=name, **options)
+    try:
+        return PettingZooBatchedEnv(
+            module.parallel_env, num_envs, seed, name=name, **kwargs, **options
+        )
+    except ValueError as exc:  # a kwarg the env refuses, a non-discrete action space
+        raise UnknownEnvError(str(exc)) from None
+
+
+def env_kwargs(name: str, suffix: str) -> dict[str, Any]:
+    """``parallel_env`` arguments from a PettingZoo name's ``:key=value,...`` suffix.
+
+    They are part of the name so that run.json and checkpoints carry them; each value is read
+    as JSON where it parses (``50``, ``true``, ``0.5``, ``"a"``) and kept as text otherwise.
+    """
+    kwargs: dict[str, Any] = {}
+    for item in suffix.split(",") if suffix else []:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip().isidentifier():
+            raise UnknownEnvError(f"env {name!r}: {item!r} is not key=value (NAME:key=value,...)")
+        try:
+            kwargs[key.strip()] = json.loads(text)
+        except json.JSONDecodeError:
+            kwargs[key.strip()] = text
+    return kwargs
 
 
 def env_spec(name: str, **options: Any) -> EnvSpec:
