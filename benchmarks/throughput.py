@@ -1,15 +1,16 @@
 """End-to-end env steps/s of distributed training, and where the time goes.
 
-For every (map, samples-per-insert, actors) cell this runs the real distributed wiring
-(``TrainingLoop`` over ``RayLearner``) on one local Ray (started once) for a fixed wall-clock
-budget, with thin timing subclasses of the replay learner and rollout worker passed in, so the
-figures come from the code ``rode train``
-runs: inserted env steps/s, learner updates/s, per-update sample/update/publish ms, how busy the
-learner was, and how much of a rollout worker's time went to stepping vs. waiting on ``insert``
-(the rate limiter's back-pressure) and weight pulls.
+For every (map, samples-per-insert, actors, learner ranks) cell this runs the real distributed
+wiring (``TrainingLoop`` over ``RayLearner``) on one local Ray (started once) for a fixed
+wall-clock budget, with thin timing subclasses of the replay learner and rollout worker passed
+in, so the figures come from the code ``rode train`` runs: inserted env steps/s, learner
+updates/s, per-update sample/update/publish ms, how busy the learner's update thread was
+(sampling runs beside it, on the prefetch thread), and how much of a rollout worker's time
+went to stepping vs. waiting on ``insert`` (the rate limiter's back-pressure) and weight pulls.
 
     .venv/bin/python benchmarks/throughput.py            # full grid, ~15 min on 2 cores
     .venv/bin/python benchmarks/throughput.py --maps 3m --seconds 30
+    .venv/bin/python benchmarks/throughput.py --maps 3s5z --spi 32 --actors 1 --learner-ranks 1 2
 """
 
 from __future__ import annotations
@@ -58,13 +59,16 @@ def _timed(obj: Any, name: str, acc: dict[str, float]) -> None:
 
 
 class TimedReplayLearner(ReplayLearner):
-    """The replay learner with sample / update / publish / insert-wait timers."""
+    """The replay learner with sample / update / publish / insert-wait timers: ``update`` is
+    rank 0's share of an update, ``_update_once`` the whole step (every rank's share, a role
+    fit when due, the publish)."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.bench: dict[str, float] = {}
         _timed(self.buffer, "sample", self.bench)
         _timed(self.learner, "update", self.bench)
+        _timed(self, "_update_once", self.bench)
         _timed(self.limiter, "await_insert", self.bench)
         _timed(self, "_publish", self.bench)
         self._bench_start = time.perf_counter()
@@ -145,13 +149,11 @@ def _where_time_goes(t: dict[str, Any], rates: dict[str, float]) -> dict[str, An
     n = max(1, lt.get("update_n", 0))
     publishes = max(1, lt.get("_publish_n", 0))
     out: dict[str, Any] = {
-        "learner_sample_ms": round(1000 * lt.get("sample", 0.0) / n, 2),
+        "learner_sample_ms": round(1000 * lt.get("sample", 0.0) / max(1, lt.get("sample_n", 0)), 2),
         "learner_update_ms": round(1000 * lt.get("update", 0.0) / n, 2),
+        "learner_step_ms": round(1000 * lt.get("_update_once", 0.0) / n, 2),
         "learner_publish_ms": round(1000 * lt.get("_publish", 0.0) / publishes, 2),
-        "learner_busy_frac": round(
-            (lt.get("sample", 0.0) + lt.get("update", 0.0) + lt.get("_publish", 0.0)) / lt["wall"],
-            3,
-        ),
+        "learner_busy_frac": round(lt.get("_update_once", 0.0) / lt["wall"], 3),
         "insert_wait_s_learner_side": round(lt.get("await_insert", 0.0), 2),
     }
     workers = []
@@ -172,10 +174,11 @@ def _where_time_goes(t: dict[str, Any], rates: dict[str, float]) -> dict[str, An
 
 
 def run_cell(
-    map_name: str, spi: float, actors: int, envs: int, seconds: float, root: Path
+    map_name: str, spi: float, actors: int, ranks: int, envs: int, seconds: float, root: Path
 ) -> dict[str, Any]:
     sets = {
         "steps": 10**9,
+        "learner_ranks": ranks,
         "samples_per_insert": spi,
         "num_envs": envs,
         "eval_interval": 10**9,  # one greedy eval at the start and one at the end only
@@ -184,7 +187,7 @@ def run_cell(
         "checkpoint_interval": 10**9,
     }
     config = build_config(map_name, map_preset(map_name), sets=sets)
-    name = f"tp-{map_name}-spi{spi:g}-a{actors}"
+    name = f"tp-{map_name}-spi{spi:g}-a{actors}-r{ranks}"
     options = DistributedOptions(actors=actors, run=name)
     load = os.getloadavg()[0]
     bench = BenchLearner(config, options, seconds)
@@ -195,6 +198,7 @@ def run_cell(
         "map": map_name,
         "samples_per_insert": spi,
         "actors": actors,
+        "learner_ranks": ranks,
         "envs_per_actor": envs,
         "load_avg_1m_before": round(load, 2),
         **rates,
@@ -219,23 +223,25 @@ def plot(cells: list[dict[str, Any]], out: Path) -> None:
     import matplotlib.pyplot as plt
 
     maps = list(dict.fromkeys(c["map"] for c in cells))
-    series = sorted({(c["samples_per_insert"], c["actors"]) for c in cells})
+    series = sorted({(c["samples_per_insert"], c["actors"], c["learner_ranks"]) for c in cells})
     fig, ax = plt.subplots(figsize=(8, 4))
     width = 0.8 / max(1, len(series))
-    for i, (spi, actors) in enumerate(series):
+    for i, (spi, actors, ranks) in enumerate(series):
         ys = [
             next(
                 (
                     c["env_steps_per_s"]
                     for c in cells
-                    if (c["map"], c["samples_per_insert"], c["actors"]) == (m, spi, actors)
+                    if (c["map"], c["samples_per_insert"], c["actors"], c["learner_ranks"])
+                    == (m, spi, actors, ranks)
                 ),
                 0,
             )
             for m in maps
         ]
         xs = [j + i * width for j in range(len(maps))]
-        label = f"SPI {'unlimited' if spi <= 0 else f'{spi:g}'}, {actors} actor(s)"
+        spi_text = "unlimited" if spi <= 0 else f"{spi:g}"
+        label = f"SPI {spi_text}, {actors} actor(s), {ranks} learner rank(s)"
         ax.bar(xs, ys, width, label=label)
     ax.set_xticks([j + 0.4 - width / 2 for j in range(len(maps))], maps)
     ax.set_ylabel("inserted env steps / s")
@@ -252,6 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--maps", nargs="+", default=["3m", "3s5z", "corridor"])
     p.add_argument("--spi", nargs="+", type=float, default=[32.0, 0.0])
     p.add_argument("--actors", nargs="+", type=int, default=[1, 2])
+    p.add_argument("--learner-ranks", nargs="+", type=int, default=[1])
     p.add_argument("--envs", type=int, default=32, help="envs per actor (rode bench actor's B)")
     p.add_argument("--seconds", type=float, default=50.0, help="wall time per cell")
     p.add_argument("--out", default=str(RESULTS / "throughput.json"))
@@ -263,9 +270,12 @@ def main(argv: list[str] | None = None) -> int:
         for map_name in args.maps:
             for spi in args.spi:
                 for actors in args.actors:
-                    cell = run_cell(map_name, spi, actors, args.envs, args.seconds, Path(tmp))
-                    print(json.dumps(cell), file=sys.stderr, flush=True)
-                    cells.append(cell)
+                    for ranks in args.learner_ranks:
+                        cell = run_cell(
+                            map_name, spi, actors, ranks, args.envs, args.seconds, Path(tmp)
+                        )
+                        print(json.dumps(cell), file=sys.stderr, flush=True)
+                        cells.append(cell)
     result = {
         "command": "python benchmarks/throughput.py " + " ".join(argv or sys.argv[1:]),
         "cpus": os.cpu_count(),

@@ -14,6 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from rode.data_parallel import masked_mean
+
 
 class ActionEncoder(nn.Module):
     def __init__(
@@ -69,4 +71,4 @@ class ActionEncoder(nn.Module):
         obs_err = (obs_pred - next_obs).pow(2).sum(-1)
         reward_err = (reward_pred - reward.unsqueeze(-1)).pow(2)
         per_agent = obs_err + reward_weight * reward_err
-        return (per_agent * mask).sum() / mask.sum().clamp(min=1)
+        return masked_mean(per_agent, mask)

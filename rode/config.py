@@ -372,6 +372,11 @@ class Config(AlgoConfig):
     # torch threads for the learner; 0 = all cores. One is the safe default: on a shared or
     # busy machine more threads oversubscribe the cores and can slow an update tenfold.
     learner_threads: int = 1
+    # Learner processes that share each update (distributed only; rode.data_parallel): each
+    # computes its share of the batch's episodes and the gradients are summed, so N ranks
+    # compute the one-learner update. ROMA and HSD have losses that are not masked means
+    # over episodes (batch norms, per-batch means) and keep one.
+    learner_ranks: int = 1
 
     # Evaluation, logging, checkpoints.
     eval_interval: int = 10_000
@@ -390,7 +395,17 @@ class Config(AlgoConfig):
     def validate(self) -> Self:
         super().validate()
         intervals = ("eval_interval", "log_interval", "checkpoint_interval")
-        _check_positive(self, ("steps", "num_envs", "eval_episodes", *intervals))
+        _check_positive(self, ("steps", "num_envs", "eval_episodes", "learner_ranks", *intervals))
+        if self.learner_ranks > 1 and self.algo in (Algo.ROMA, Algo.HSD):
+            raise ConfigError(
+                f"learner_ranks={self.learner_ranks}: {self.algo} trains on one learner (its"
+                " losses are not means over episodes)"
+            )
+        if self.learner_ranks > self.batch_size:
+            raise ConfigError(
+                f"learner_ranks={self.learner_ranks}: more ranks than episodes in a batch"
+                f" (batch_size={self.batch_size})"
+            )
         if self.seed < 0:
             raise ConfigError(f"seed={self.seed}: must be 0 or positive")
         for key in OBS_OPTIONS:

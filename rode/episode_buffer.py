@@ -165,6 +165,10 @@ class Batch:
     def to(self, device: torch.device | str) -> Batch:
         return Batch(**{k: v.to(device, non_blocking=True) for k, v in vars(self).items()})
 
+    def pin_memory(self) -> Batch:
+        """In page-locked memory, so that ``to("cuda")`` copies without blocking the host."""
+        return Batch(**{k: v.pin_memory() for k, v in vars(self).items()})
+
 
 def collate(episodes: list[Episode]) -> Batch:
     """Pad episodes to the longest of them and stack into tensors."""

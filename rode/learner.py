@@ -28,6 +28,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from rode import data_parallel
 from rode.action_encoder import ActionEncoder
 from rode.checkpoint import Checkpoint, optimizer_from_blobs, optimizer_to_blobs
 from rode.config import (
@@ -40,6 +41,7 @@ from rode.config import (
     RoleReturn,
     RoleSpaces,
 )
+from rode.data_parallel import masked_mean
 from rode.envs.base import EnvSpec
 from rode.episode_buffer import Batch
 from rode.hsd import low_level_rewards
@@ -56,11 +58,6 @@ from rode.role_action_spaces import (
     random_role_action_spaces,
 )
 from rode.roma import RomaSteps, regularisers
-
-
-def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """The mean over the entries that exist; 0, not NaN, when none does."""
-    return (x * mask).sum() / mask.sum().clamp(min=1)
 
 
 class Hidden(NamedTuple):
@@ -486,18 +483,19 @@ class Learner:
 
     # -- the update --------------------------------------------------------------------------
 
-    def train_forward_model(self, b: Batch) -> float:
+    def train_forward_model(self, b: Batch) -> torch.Tensor:
         """Step 1: one step of the forward model on its own optimiser; the new {z_a} go to the
-        role policies and the role selector at once."""
+        role policies and the role selector at once. Returns the loss, still on the device."""
         encoder, optimizer = self.action_encoder, self.encoder_optimizer
         assert encoder is not None and optimizer is not None, "only RODE has a forward model"
         loss = forward_model_loss(encoder, b, self.config.forward_model_reward_weight)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        data_parallel.all_reduce_gradients(encoder.parameters())
         torch.nn.utils.clip_grad_norm_(encoder.parameters(), self.config.grad_clip)
         optimizer.step()
         self._publish_action_repr(encoder)
-        return loss.item()
+        return loss.detach()
 
     def td_losses(self, b: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The loss of steps 2-3 (action TD, plus role TD with roles) and the figures to log."""
@@ -528,20 +526,29 @@ class Learner:
         return loss + logged["role_td_loss"], logged
 
     def update(self, b: Batch) -> dict[str, float]:
-        """One learner step; returns the losses for logging."""
+        """One learner step; returns the losses for logging.
+
+        With data-parallel ranks (``rode.data_parallel``) ``b`` is this rank's share of the
+        batch: the gradients are summed before the clip, and the logged figures are summed
+        over the ranks too, so every rank returns the whole batch's. They reach the host in
+        one copy: a read per figure would wait for the device once per figure.
+        """
         b = b.to(self.device)
-        metrics: dict[str, float] = {}
+        logged: dict[str, torch.Tensor] = {}
         if self.trains_action_encoder:
-            metrics["encoder_loss"] = self.train_forward_model(b)
-        loss, logged = self.td_losses(b)
-        metrics |= {k: v.item() for k, v in logged.items()}
+            logged["encoder_loss"] = self.train_forward_model(b)
+        loss, td_logged = self.td_losses(b)
+        logged |= td_logged
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        data_parallel.all_reduce_gradients(self.networks.parameters())
         grad_norm = torch.nn.utils.clip_grad_norm_(
             self.networks.parameters(), self.config.grad_clip
         )
         self.optimizer.step()
-        metrics["grad_norm"] = float(grad_norm)
+        summed = data_parallel.total(torch.stack([v.detach() for v in logged.values()]))
+        figures = torch.cat([summed, grad_norm.detach().reshape(1)]).tolist()
+        metrics = dict(zip([*logged, "grad_norm"], figures, strict=True))
         self.updates += 1
         if self.updates % self.config.target_update_interval == 0:
             self.target.load_state_dict(self.networks.state_dict())

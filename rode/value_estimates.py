@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import torch
 
+from rode.data_parallel import masked_mean
 from rode.episode_buffer import Episode, collate
-from rode.learner import masked_mean
 from rode.mixer import IndependentQ, mix
 from rode.networks import RodeNetworks, one_hot_last_actions
 from rode.packing import unroll

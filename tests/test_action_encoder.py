@@ -76,7 +76,7 @@ def test_reward_weight_lambda_e_scales_the_reward_term() -> None:
     for weight in (0.0, 1.0, 10.0):
         torch.manual_seed(3)  # the same initial forward model for every weight
         config = Config(**map_preset(NAME), map=NAME, forward_model_reward_weight=weight)
-        losses[weight] = Learner(env.spec, config.validate()).train_forward_model(batch)
+        losses[weight] = float(Learner(env.spec, config.validate()).train_forward_model(batch))
     slope = losses[1.0] - losses[0.0]
     assert slope > 1e-4
     assert losses[10.0] - losses[0.0] == pytest.approx(10 * slope, rel=1e-4)

@@ -94,6 +94,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     ray.add_argument("--ray-address", help="Ray cluster to join (default: RAY_ADDRESS, else local)")
     ray.add_argument("--actors", type=int, help="rollout workers (default: one per spare core)")
     ray.add_argument("--envs-per-actor", type=int, help="batched envs per rollout worker")
+    ray.add_argument(
+        "--learner-ranks", type=int, help="learner processes sharing each update (default 1)"
+    )
     ray.add_argument("--samples-per-insert", type=float, help="episodes sampled per inserted")
     ray.add_argument("--eval-interval", type=int, help="env steps between greedy evaluations")
     ray.add_argument("--eval-episodes", type=int, help="greedy episodes per evaluation")
@@ -111,6 +114,7 @@ def _overrides(args: argparse.Namespace) -> dict[str, object]:
         "refit_interval": args.refit_interval,
         "save_replay": args.save_replay,
         "num_envs": args.envs_per_actor,
+        "learner_ranks": args.learner_ranks,
         "samples_per_insert": args.samples_per_insert,
         "eval_interval": args.eval_interval,
         "eval_episodes": args.eval_episodes,
@@ -201,6 +205,8 @@ def run(args: argparse.Namespace) -> int:
         registry.check(name)
     except (ConfigError, UnknownEnvError, CheckpointError, RegistryError) as exc:
         raise UsageError(str(exc)) from None
+    if args.local and config.learner_ranks > 1:
+        raise UsageError(f"learner_ranks={config.learner_ranks} runs on Ray: drop --local")
     _check_run_dir(run_dir)
 
     def save(ckpt: Checkpoint) -> str:
@@ -302,10 +308,11 @@ def _distributed(
     import ray  # after services.distributed, which sets RAY_AUTH_MODE for ray's import
 
     connect_ray(args.ray_address, args.metrics_export_port)
-    gpus = 1.0 if ray.cluster_resources().get("GPU", 0) >= 1 else 0.0
+    # A GPU for each learner rank, or none: NCCL wants one device per rank.
+    gpus = 1.0 if ray.cluster_resources().get("GPU", 0) >= config.learner_ranks else 0.0
     address, token = clustering
     options = DistributedOptions(
-        actors=args.actors or default_actors(),
+        actors=args.actors or default_actors(config.learner_ranks),
         run=name,
         clustering=address,
         learner_gpus=gpus,

@@ -18,6 +18,8 @@ from typing import Any
 import ray
 from ray._private import ray_constants
 from ray.exceptions import GetTimeoutError, RayActorError, RayError
+from ray.util.placement_group import PlacementGroup, placement_group, remove_placement_group
+from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
 
 from rode.checkpoint import Checkpoint
 from rode.config import Config
@@ -25,6 +27,7 @@ from rode.envs.registry import env_spec
 from rode.learner import check_env_supports
 from rode.training_loop import CheckpointSink, Clock, LearnerStats, Progress, TrainingLoop
 from services.distributed import metrics
+from services.distributed.learner_ranks import LearnerRank, cpu_shares
 from services.distributed.replay_learner import ReplayLearner
 from services.distributed.rollout import EvalWorker, RolloutWorker
 from services.errors import RunFailed
@@ -43,7 +46,7 @@ class DistributedOptions:
     actors: int
     run: str
     clustering: str | None = None
-    learner_gpus: float = 0.0
+    learner_gpus: float = 0.0  # per learner rank
     clustering_token: str | None = None
     clustering_ca: str | None = None  # a PEM path readable where the learner runs
 
@@ -86,10 +89,26 @@ def private_temp_dir() -> Path:
     return root / "ray"
 
 
-def default_actors() -> int:
-    """One rollout worker per core beyond the learner's, at least one."""
+def default_actors(learner_ranks: int = 1) -> int:
+    """One rollout worker per core beyond the learner ranks', at least one."""
     cpus = int(ray.cluster_resources().get("CPU", os.cpu_count() or 1))
-    return max(1, cpus - 1)
+    return max(1, cpus - learner_ranks)
+
+
+def learner_placement(ranks: int, cpus: float, gpus: float) -> PlacementGroup:
+    """The learner ranks' bundles, packed onto as few nodes as hold them (the all-reduce is
+    cheapest within a node); RunFailed if the cluster cannot hold them."""
+    bundle = {"CPU": cpus, **({"GPU": gpus} if gpus else {})}
+    group = placement_group([bundle] * ranks, strategy="PACK")
+    try:
+        ray.get(group.ready(), timeout=LEARNER_START_TIMEOUT_S)
+    except GetTimeoutError:
+        remove_placement_group(group)
+        raise RunFailed(
+            f"the cluster cannot hold {ranks} learner ranks of {bundle} within"
+            f" {LEARNER_START_TIMEOUT_S:.0f} s"
+        ) from None
+    return group
 
 
 class RayLearner:
@@ -107,17 +126,36 @@ class RayLearner:
         self.config, self.options = config, options
         cfg = config.to_dict()
         cpus = float(ray.cluster_resources().get("CPU", 1))
-        worker_cpus = max(0.1, min(1.0, (cpus - 1) / max(1, options.actors)))
+        ranks = config.learner_ranks
+        rank_cpus, worker_cpus = cpu_shares(cpus, ranks, options.actors)
+        resources = {"num_cpus": rank_cpus, "num_gpus": options.learner_gpus}
+        self._placement: PlacementGroup | None = None
+        placed: list[dict[str, Any]] = [{}]
+        if ranks > 1:
+            self._placement = learner_placement(ranks, rank_cpus, options.learner_gpus)
+            placed = [
+                {
+                    "scheduling_strategy": PlacementGroupSchedulingStrategy(
+                        self._placement, placement_group_bundle_index=i
+                    )
+                }
+                for i in range(ranks)
+            ]
+        self.ranks: list[Any] = [
+            ray.remote(LearnerRank).options(**resources, **placed[i]).remote(cfg, i)
+            for i in range(1, ranks)
+        ]
         # Actor handles are Any: Ray's stubs do not type ``handle.method.remote``.
         self.learner: Any = (
             ray.remote(learner_cls)
-            .options(num_cpus=1, num_gpus=options.learner_gpus, max_concurrency=options.actors + 8)
+            .options(**resources, **placed[0], max_concurrency=options.actors + 8)
             .remote(
                 cfg,
                 options.clustering,
                 options.run,
                 options.clustering_token,
                 options.clustering_ca,
+                self.ranks,
             )
         )
         self._worker_cls: Any = ray.remote(worker_cls).options(num_cpus=worker_cpus)
@@ -244,8 +282,11 @@ class RayLearner:
         self.last_sources = self._answer(self.learner.sources.remote(), "sources()")
 
     def close(self) -> None:
-        ray.kill(self._eval)
-        ray.kill(self.learner)
+        """Every actor of the run, gone (after ``stop`` or after a failure)."""
+        for actor in [*self.workers.values(), self._eval, self.learner, *self.ranks]:
+            ray.kill(actor)
+        if self._placement is not None:
+            remove_placement_group(self._placement)
 
 
 class DistributedTrainer(TrainingLoop):
@@ -273,4 +314,5 @@ class DistributedTrainer(TrainingLoop):
         try:
             return super().run()
         except RunFailed as exc:
+            self._learner.close()  # what is left of the run would hold its CPUs
             raise RunFailed(f"{exc}; last checkpoint: {self.last_checkpoint or 'none'}") from None

@@ -1,19 +1,24 @@
 """The replay learner: a Ray actor holding the episode buffer, the rate limiter and the Learner.
 
 Rollout workers call ``insert`` (which blocks while the learner is behind, by the rate
-limiter) and pull weights with ``weights(known_version)``; a background thread samples and
-updates. Weights, role action spaces and action representations travel together as the
-networks' state dict, published with a single ``ray.put`` per publish interval. A role fit
-runs on that thread outside the network lock (on a copy of {z_a}; the new spaces switch in
-under the lock), so a slow clustering service never holds up a checkpoint or a weight pull.
+limiter) and pull weights with ``weights(known_version)``. Two background threads keep the
+update busy: one samples and collates the next batch while the other runs the current update
+(a queue of one batch between them). Weights, role action spaces and action representations
+travel together as the networks' state dict, published with a single ``ray.put`` per publish
+interval. A role fit runs on the update thread outside the network lock (on a copy of {z_a};
+the new spaces switch in under the lock), so a slow clustering service never holds up a
+checkpoint or a weight pull. With ``learner_ranks`` > 1 this actor is rank 0 of the
+data-parallel update (``services.distributed.learner_ranks``).
 """
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
 import traceback
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -24,6 +29,7 @@ from rode.checkpoint import Checkpoint
 from rode.config import Config, apply
 from rode.envs.registry import env_spec
 from rode.episode_buffer import (
+    Batch,
     Episode,
     EpisodeBuffer,
     replay_from_checkpoint,
@@ -35,6 +41,7 @@ from rode.reporting import role_counts
 from rode.training_loop import LearnerStats
 from services.clustering import make_clusterer
 from services.distributed import metrics
+from services.distributed.learner_ranks import RankGroup, learner_device
 
 RECENT_EPISODES = 100
 
@@ -47,16 +54,20 @@ class ReplayLearner:
         run: str,
         clustering_token: str | None = None,
         clustering_ca: str | None = None,
+        ranks: list[Any] | None = None,
     ) -> None:
+        """``ranks``: Ray handles of the other learner ranks (``LearnerRank``), if any."""
         self.config = cfg = apply(Config(), config).validate()
         if cfg.learner_threads:
             torch.set_num_threads(cfg.learner_threads)
         torch.manual_seed(cfg.seed)
         self.spec = env_spec(cfg.map, **cfg.env_options())
         self.tags = {"map": cfg.map, "run": run}
-        device = "cuda" if ray.get_gpu_ids() and torch.cuda.is_available() else "cpu"
+        device = learner_device()
         clusterer = make_clusterer(clustering, clustering_token, clustering_ca)
         self.learner = Learner(self.spec, cfg, clusterer, device)
+        self.ranks = RankGroup(ranks, self.learner) if ranks else None
+        self._pin = device == "cuda"  # page-locked batches copy to the GPU asynchronously
         self.buffer = EpisodeBuffer(cfg.buffer_size, cfg.seed, cfg.replay_float16)
         self.limiter = RateLimiter(cfg.samples_per_insert, cfg.batch_size, cfg.batch_size)
         self.env_steps = 0
@@ -75,7 +86,11 @@ class ReplayLearner:
         self._net_lock = threading.Lock()  # the networks: updates vs. checkpoints
         self._stop = threading.Event()
         self._error: str | None = None
-        self._thread = threading.Thread(target=self._train_loop, daemon=True)
+        self._batches: queue.Queue[tuple[Batch, int]] = queue.Queue(maxsize=1)
+        self._threads = [
+            threading.Thread(target=self._guarded(loop), daemon=True)
+            for loop in (self._sample_loop, self._train_loop)
+        ]
         self._publish()
 
     # -- called by rollout workers -----------------------------------------------------------
@@ -129,7 +144,8 @@ class ReplayLearner:
     # -- the training thread -----------------------------------------------------------------
 
     def start(self) -> None:
-        self._thread.start()
+        for thread in self._threads:
+            thread.start()
 
     def _publish(self) -> None:
         state = {k: v.detach().cpu().clone() for k, v in self.learner.networks.state_dict().items()}
@@ -137,23 +153,49 @@ class ReplayLearner:
         self.version += 1
         metrics.gauge("rode_weight_version").set(self.version, tags=self.tags)
 
-    def _train_loop(self) -> None:
-        try:
-            while not self._stop.is_set():
-                if not self.limiter.await_sample(timeout=0.2):
-                    continue
-                self._update_once()
-        except Exception:  # surfaced to the driver by stats()
-            self._error = traceback.format_exc(limit=5)
+    def _guarded(self, loop: Callable[[], None]) -> Callable[[], None]:
+        """``loop`` with its exception kept for ``stats()`` to raise to the driver."""
 
-    def _update_once(self) -> None:
+        def run() -> None:
+            try:
+                loop()
+            except Exception:
+                self._error = traceback.format_exc(limit=5)
+                self._stop.set()
+
+        return run
+
+    def _sample_loop(self) -> None:
+        """Draw the next batch while the current update runs."""
+        cfg = self.config
+        while not self._stop.is_set():
+            if not self.limiter.await_sample(timeout=0.2):
+                continue
+            with self._lock:
+                batch = self.buffer.sample(cfg.batch_size)
+                env_steps = self.env_steps
+            if self._pin:
+                batch = batch.pin_memory()
+            while not self._stop.is_set():
+                try:
+                    self._batches.put((batch, env_steps), timeout=0.2)
+                    break
+                except queue.Full:
+                    continue
+
+    def _train_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                batch, env_steps = self._batches.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            self._update_once(batch, env_steps)
+
+    def _update_once(self, batch: Batch, env_steps: int) -> None:
         cfg, learner = self.config, self.learner
-        with self._lock:
-            batch = self.buffer.sample(cfg.batch_size)
-            env_steps = self.env_steps
         start = time.perf_counter()
         with self._net_lock:
-            result = learner.update(batch)
+            result = self.ranks.update(batch) if self.ranks else learner.update(batch)
             request = learner.role_fit_request(env_steps)
             if request is None and learner.updates % cfg.publish_interval == 0:
                 self._publish()
@@ -165,6 +207,8 @@ class ReplayLearner:
             spaces = learner.fit_roles(request)
             with self._net_lock:
                 learner.apply_role_fit(spaces, env_steps)
+                if self.ranks:
+                    self.ranks.apply_role_fit(spaces, env_steps)
                 self._publish()
         for key, value in result.items():
             self._losses.setdefault(key, []).append(value)
@@ -253,6 +297,8 @@ class ReplayLearner:
             state = ckpt.documents["replay_learner"]
             self.env_steps, self.episodes = state["env_steps"], state["episodes"]
             replay_from_checkpoint(ckpt, self.buffer, self.limiter, self.spec)
+            if self.ranks:
+                self.ranks.sync()
             self._publish()
 
     def action_repr(self) -> tuple[torch.Tensor, list[list[int]]]:
@@ -262,5 +308,8 @@ class ReplayLearner:
     def stop(self) -> None:
         self._stop.set()
         self.limiter.close()
-        if self._thread.is_alive():
-            self._thread.join(timeout=30)
+        for thread in self._threads:
+            if thread.is_alive():
+                thread.join(timeout=30)
+        if self.ranks:
+            self.ranks.stop()

@@ -2,7 +2,8 @@
 
 A worker pulls weights only when the learner's version advanced (the version comes back with
 every insert), tags each episode with (actor id, incarnation, seq, policy version) and pushes
-finished episodes to the replay learner, whose ``insert`` blocks while the learner is behind.
+the episodes a ``collect`` finished to the replay learner in one call, whose ``insert`` blocks
+while the learner is behind.
 """
 
 from __future__ import annotations
@@ -50,28 +51,26 @@ class RolloutWorker:
         self.version = self.actor.policy_version = version
 
     def collect(self, steps: int) -> dict[str, Any]:
-        """Step every env ``steps`` times, pushing finished episodes as they come."""
-        start, episodes = time.perf_counter(), 0
-        for _ in range(steps):
-            finished = self.actor.step(self.epsilon)
-            if not finished:
-                continue
-            episodes += len(finished)
+        """Step every env ``steps`` times, then push the finished episodes in one insert (a
+        round trip per finished step cost a fifth to a half of a worker's time)."""
+        start = time.perf_counter()
+        finished = [ep for _ in range(steps) for ep in self.actor.step(self.epsilon)]
+        if finished:
             status = ray.get(self.learner.insert.remote(finished))
             self.epsilon = status["epsilon"]
             if status["version"] > self.version:
                 self._pull()
-            if self.config.uses_roles:
-                counts = role_counts(finished, self.networks.n_roles, self.config.role_interval)
-                for role, count in enumerate(counts):
-                    if count:
-                        tags = {**self.tags, "role": str(role)}
-                        metrics.counter("rode_role_selections").inc(count, tags=tags)
+        if finished and self.config.uses_roles:
+            counts = role_counts(finished, self.networks.n_roles, self.config.role_interval)
+            for role, count in enumerate(counts):
+                if count:
+                    tags = {**self.tags, "role": str(role)}
+                    metrics.counter("rode_role_selections").inc(count, tags=tags)
         env_steps = steps * self.env.num_envs
         metrics.counter("rode_env_steps").inc(env_steps, tags=self.tags)
         return {
             "env_steps": env_steps,
-            "episodes": episodes,
+            "episodes": len(finished),
             "seconds": time.perf_counter() - start,
             "version": self.version,
         }
