@@ -1,11 +1,13 @@
 """The replay learner: a Ray actor holding the episode buffer, the rate limiter and the Learner.
 
 Rollout workers call ``insert`` (which blocks while the learner is behind, by the rate
-limiter) and pull weights with ``weights(known_version)``. Two background threads keep the
-update busy: one samples and collates the next batch while the other runs the current update
-(a queue of one batch between them). Weights, role action spaces and action representations
-travel together as the networks' state dict, published with a single ``ray.put`` per publish
-interval. A role fit runs on the update thread outside the network lock (on a copy of {z_a};
+limiter) and pull weights with ``weights(known_version)``. Three background threads keep the
+update busy: one samples and collates the next batch while another runs the current update
+(a queue of one batch between them), and a third puts the weights in the object store while
+the next update runs. Weights, role action spaces and action representations travel together
+as the networks' state dict, snapshotted under the network lock every publish interval and at
+every role fit, and published in that order (a snapshot not yet put when a newer one comes is
+dropped). A role fit runs on the update thread outside the network lock (on a copy of {z_a};
 the new spaces switch in under the lock), so a slow clustering service never holds up a
 checkpoint or a weight pull. With ``learner_ranks`` > 1 this actor is rank 0 of the
 data-parallel update (``services.distributed.learner_ranks``).
@@ -13,6 +15,7 @@ data-parallel update (``services.distributed.learner_ranks``).
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 import time
@@ -73,8 +76,7 @@ class ReplayLearner:
         self.env_steps = 0
         self.episodes = 0
         self.duplicates = 0
-        self.version = 0
-        self._weights: ray.ObjectRef | None = None
+        self._published: tuple[int, ray.ObjectRef | None] = (0, None)  # (version, weights)
         self._last_seq: dict[tuple[int, int], int] = {}
         self._recent: deque[tuple[float, bool]] = deque(maxlen=RECENT_EPISODES)
         self._losses: dict[str, list[float]] = {}
@@ -87,11 +89,12 @@ class ReplayLearner:
         self._stop = threading.Event()
         self._error: str | None = None
         self._batches: queue.Queue[tuple[Batch, int]] = queue.Queue(maxsize=1)
+        self._outbox: queue.Queue[dict[str, torch.Tensor]] = queue.Queue(maxsize=1)
         self._threads = [
             threading.Thread(target=self._guarded(loop), daemon=True)
-            for loop in (self._sample_loop, self._train_loop)
+            for loop in (self._sample_loop, self._train_loop, self._publish_loop)
         ]
-        self._publish()
+        self._publish(self._snapshot())
 
     # -- called by rollout workers -----------------------------------------------------------
 
@@ -135,11 +138,17 @@ class ReplayLearner:
             "epsilon": self.config.epsilon_at(self.env_steps),
         }
 
+    @property
+    def version(self) -> int:
+        """The published weights' version, 1 from the start (the initial weights)."""
+        return self._published[0]
+
     def weights(self, known_version: int) -> tuple[int, tuple[ray.ObjectRef], float] | None:
         """The latest weights if newer than ``known_version`` (the ref is wrapped, not resolved)."""
-        if known_version >= self.version or self._weights is None:
+        version, ref = self._published
+        if known_version >= version or ref is None:
             return None
-        return self.version, (self._weights,), self.config.epsilon_at(self.env_steps)
+        return version, (ref,), self.config.epsilon_at(self.env_steps)
 
     # -- the training thread -----------------------------------------------------------------
 
@@ -147,11 +156,29 @@ class ReplayLearner:
         for thread in self._threads:
             thread.start()
 
-    def _publish(self) -> None:
-        state = {k: v.detach().cpu().clone() for k, v in self.learner.networks.state_dict().items()}
-        self._weights = ray.put(state)
-        self.version += 1
+    def _snapshot(self) -> dict[str, torch.Tensor]:
+        """The networks' state on the CPU (under the network lock: a consistent one)."""
+        return {k: v.detach().cpu().clone() for k, v in self.learner.networks.state_dict().items()}
+
+    def _publish(self, state: dict[str, torch.Tensor]) -> None:
+        """``state`` in the object store as the next version (the version and its weights
+        change as one, for ``weights``)."""
+        self._published = (self.version + 1, ray.put(state))
         metrics.gauge("rode_weight_version").set(self.version, tags=self.tags)
+
+    def _offer(self, state: dict[str, torch.Tensor]) -> None:
+        """Hand ``state`` to the publishing thread, in place of one it has not taken yet
+        (only the update thread offers, so the slot is free after the drain)."""
+        with contextlib.suppress(queue.Empty):
+            self._outbox.get_nowait()
+        self._outbox.put_nowait(state)
+
+    def _publish_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._publish(self._outbox.get(timeout=0.2))
+            except queue.Empty:
+                continue
 
     def _guarded(self, loop: Callable[[], None]) -> Callable[[], None]:
         """``loop`` with its exception kept for ``stats()`` to raise to the driver."""
@@ -198,7 +225,7 @@ class ReplayLearner:
             result = self.ranks.update(batch) if self.ranks else learner.update(batch)
             request = learner.role_fit_request(env_steps)
             if request is None and learner.updates % cfg.publish_interval == 0:
-                self._publish()
+                self._offer(self._snapshot())
         metrics.update_latency().observe(time.perf_counter() - start, tags=self.tags)
         metrics.counter("rode_learner_updates").inc(1, tags=self.tags)
         if request is not None:
@@ -209,7 +236,7 @@ class ReplayLearner:
                 learner.apply_role_fit(spaces, env_steps)
                 if self.ranks:
                     self.ranks.apply_role_fit(spaces, env_steps)
-                self._publish()
+                self._offer(self._snapshot())
         for key, value in result.items():
             self._losses.setdefault(key, []).append(value)
 
@@ -299,7 +326,7 @@ class ReplayLearner:
             replay_from_checkpoint(ckpt, self.buffer, self.limiter, self.spec)
             if self.ranks:
                 self.ranks.sync()
-            self._publish()
+            self._publish(self._snapshot())  # before start(): the workers' first pull
 
     def action_repr(self) -> tuple[torch.Tensor, list[list[int]]]:
         with self._net_lock:
