@@ -1,37 +1,33 @@
-"""Reproduce the paper on skirmish: a resumable queue of ``rode train`` runs, then the figures.
+"""Reproduce the paper on skirmish: the grids' progress, then the figures.
 
+    rode sweep benchmarks/sweeps/EXP.yaml --hours H --parallel 2   # run or continue a grid
     python benchmarks/reproduce.py list [EXP ...]        # each run: env steps done / budget
-    python benchmarks/reproduce.py run EXP ... [--parallel 2] [--hours H] [--steps N] [--maps M]
-                                               [--seeds S] [--algos A]
     python benchmarks/reproduce.py report EXP ...        # JSON + PNG into benchmarks/results/
     python benchmarks/reproduce.py values EXP ... [--every-version]  # Q_tot against the return
 
-``--root DIR``, ``--registry URL`` and ``--artifacts URI`` (before the verb) put run dirs,
+``--root DIR``, ``--registry URL`` and ``--artifacts URI`` (before the verb) read run dirs,
 checkpoints and their blobs elsewhere (benchmarks/README.md).
 
-Every run is one ``rode train --local`` process. Its run dir, ``benchmarks/queue/<exp>/<run>``,
-is kept in git (metrics.jsonl, run.json, role_fits.jsonl; logs and PNGs are ignored), and its
-checkpoints go to the file registry ``runs/reproduce/registry``. Sessions end and processes
-with them, so the queue also copies each run's latest checkpoint to ``<run dir>/resume/`` as
-soon as the child saves it: the queue's memory across machines, which a lost machine costs at
-most one checkpoint interval of. A run continues from the registry, else from ``resume/``; it
-is done when it has logged its budget (``resume/`` is then deleted). At the ``--hours``
-deadline (or on Ctrl-C) the queue sends its children SIGTERM once; they save a checkpoint and
-exit, so the same command continues the grid later. Each run dir is locked (``queue.lock``)
-while a child trains it, so a second queue started in another shell skips that run instead of
-training it twice.
-``--steps`` caps every budget for a first pass; running again without it extends the same
-runs to the full budget.
+Each experiment is a sweep spec, ``benchmarks/sweeps/<exp>.yaml``, whose trials train in
+committed run dirs: ``benchmarks/queue/<exp>/<run>`` is kept in git (metrics.jsonl, run.json,
+role_fits.jsonl; logs and PNGs are ignored), with the run's latest checkpoint in ``resume/``
+until it has logged its budget; its final checkpoint goes to the file registry
+``runs/reproduce/registry``. ``rode sweep`` (``services/sweep``) trains them: each trial is a
+``rode train --local`` run that continues from its ``resume/`` on whatever machine, skips a run
+at its budget, and stops with a checkpoint at the ``--hours`` deadline, so the same command
+continues the grid in a later session. This script reads those run dirs; it once trained them
+too, with a queue of its own, which the sweep specs replaced.
 
-Experiments (issue 7; paper sections 4.1-4.3 and appendix D):
+Experiments (issue 7; paper sections 4.1-4.3 and appendix D), each spec's header says more:
   repr        action representations at t_e=50K on 4 maps, 3 seeds (ARI of attack clusters)
   benchmark   RODE vs QMIX, 1M steps, the five hard and super-hard maps, 3 seeds
   vdn         VDN on the same maps and budget, reported beside the benchmark's runs
   easy        RODE, QMIX, VDN on the easy maps 2s3z and 3s5z
   ablation    full/random spaces, no action representations, both; two super-hard maps (+ QMIX)
+  td_lambda   TD(lambda) on 6h_vs_8z beside the benchmark's 1-step runs
   interval    role interval c in {3, 5, 7} on 3s_vs_5z
-  transfer    RODE on corridor with fixed-size observations, for zero-shot corridor_2x/3x
   outliers    RODE with outlier_rule=grow_k against the paper's rule, 5m_vs_6m and 3s5z_vs_3s6z
+  transfer    RODE on corridor with fixed-size observations, for zero-shot corridor_2x/3x
   authors     (issue 51) RODE with the released code's cluster rule and epsilon reset on four
               maps, 3 seeds, beside QMIX; on corridor also each choice alone (one seed)
   authors_transfer  the transfer run again with those choices, for zero-shot corridor_2x/3x
@@ -43,18 +39,11 @@ RODE runs used the paper's rule without the reset (each run.json holds its confi
 from __future__ import annotations
 
 import argparse
-import fcntl
 import json
-import os
-import shutil
-import signal
 import subprocess
 import sys
-import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TextIO
 
 import numpy as np
 
@@ -62,7 +51,6 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from rode.analysis import attack_type_ari, moves_attacks_ari  # noqa: E402
-from rode.checkpoint import read_metadata, write_checkpoint  # noqa: E402
 from rode.config import Algo, OutlierRule  # noqa: E402
 from rode.envs.registry import skirmish_map_name  # noqa: E402
 from rode.envs.skirmish import get_map  # noqa: E402
@@ -70,12 +58,14 @@ from rode.envs.skirmish.batched import action_kinds  # noqa: E402
 from rode.plots import plot_value_estimates  # noqa: E402
 from rode.role_action_spaces import fit_role_action_spaces  # noqa: E402
 from services.registry import Registry, RegistryError, open_registry  # noqa: E402
+from services.sweep.spec import RUN_KEY, SweepSpec, load_spec  # noqa: E402
+from services.sweep.storage import RESUME, kept_steps, run_dir_steps  # noqa: E402
 
 QUEUE = ROOT / "benchmarks" / "queue"
+SWEEPS = ROOT / "benchmarks" / "sweeps"
 REGISTRY = f"file://{ROOT / 'runs' / 'reproduce' / 'registry'}"
 RESULTS = ROOT / "benchmarks" / "results" / "reproduce"
 RODE = str(ROOT / ".venv" / "bin" / "rode")
-SEEDS = (0, 1, 2)
 MILESTONES = (200_000, 300_000, 500_000)  # env steps at which reports quote the test win rate
 # Speeds for the run-hours estimate count from here: past t_e, where a long run spends its time
 # (the forward-model phase before it is slower, and the repr runs measure nothing else).
@@ -87,160 +77,74 @@ WIN_AT_HEADS = tuple(f"win at {m // 1000}K" for m in MILESTONES)
 MEAN_WINDOW = (400_000, 500_000)
 WINDOW_HEAD = f"mean win {MEAN_WINDOW[0] // 1000}-{MEAN_WINDOW[1] // 1000}K"
 SOLVED_HEAD = f"first win >= {SOLVED}"
-KEEP_VERSIONS = 2  # registry versions kept per run once it exits (the latest plus one)
-STATUS_SECONDS = 60.0
-
-HARD = ("5m_vs_6m", "3s_vs_5z")
-SUPER_HARD = ("corridor", "3s5z_vs_3s6z", "6h_vs_8z")
-EASY = ("2s3z", "3s5z")
-REPR_MAPS = ("corridor", "3s5z_vs_3s6z", "MMM2", "2c_vs_64zg")
-ABLATION_MAPS = ("3s5z_vs_3s6z", "corridor")  # where the paper's RODE leads most
-ABLATIONS = ("full_spaces", "random_spaces", "no_repr", "full_no_repr")
-OUTLIER_MAPS = ("5m_vs_6m", "3s5z_vs_3s6z")  # one role vs three; attack types merged vs split
-GROW_K = ("outlier_rule=grow_k",)
-TRANSFER_SETS = (
-    "obs_allies=5",
-    "obs_enemies=24",
-    "agent_id_input=false",
-    "last_action_input=false",
-)
 TRANSFER_TARGETS = ("corridor_2x", "corridor_3x")
-# TD(lambda) where RODE's and QMIX's values ran away at 1-step targets; 0.3 is pymarl2's
-# lambda for QMIX on this map.
-TD_LAMBDA_MAPS = ("6h_vs_8z",)
-TD_LAMBDA_SETS = ("td_lambda=0.3",)
 EVAL_EPISODES = 32  # greedy episodes of a transfer or values evaluation
-# Every queued run checkpoints often enough that a killed process loses little.
-COMMON_SETS = ("checkpoint_interval=50000",)
-# Issue 51: the released code's choices (cluster rule, epsilon reset at t_e), written out so a
-# later change of default does not change what these runs mean; each alone on corridor.
-AUTHORS_MAPS = ("corridor", "3s5z_vs_3s6z", "MMM2", "5m_vs_6m")
-AUTHORS_SETS = ("outlier_rule=authors", "epsilon_reset_at_fit=true")
-ONE_CHOICE = {
-    "noreset": ("outlier_rule=authors", "epsilon_reset_at_fit=false"),
-    "paperrule": ("outlier_rule=paper", "epsilon_reset_at_fit=true"),
-}
-NEITHER = ("outlier_rule=paper", "epsilon_reset_at_fit=false")
+GRIDS = (
+    "repr",
+    "benchmark",
+    "vdn",
+    "easy",
+    "ablation",
+    "td_lambda",
+    "interval",
+    "outliers",
+    "transfer",
+    "authors",
+    "authors_transfer",
+)
+# A run's identity is its run dir; these of its trial's values the Run has fields for.
+_OWN_FIELDS = (RUN_KEY, "map", "algo", "seed", "ablation", "steps")
 
 
 @dataclass(frozen=True)
 class Run:
-    """One ``rode train`` invocation of an experiment grid."""
+    """One trial of an experiment's sweep spec: its run dir ``<root>/<path>`` and its config."""
 
-    exp: str
+    path: str  # <exp>/<name>
     map: str
     algo: str
     seed: int
     steps: int
     ablation: str = "none"
-    sets: tuple[str, ...] = ()
-    keep_checkpoint: bool = False  # keep resume/ once done too (the transfer run is evaluated)
-    tag: str = ""  # tells apart variants whose sets the name does not show
+    sets: tuple[str, ...] = ()  # its other values than the Run's fields, as KEY=VALUE
+    keep_checkpoint: bool = False  # resume/ stays once done (the transfer run is evaluated)
+
+    @property
+    def exp(self) -> str:
+        return self.path.split("/")[0]
 
     @property
     def name(self) -> str:
-        parts = [self.exp, self.algo]
-        if self.ablation != "none":
-            parts.append(self.ablation)
-        if self.tag:
-            parts.append(self.tag)
-        parts += [s.replace("role_interval=", "c") for s in self.sets if "role_interval" in s]
-        return "-".join([*parts, self.map.replace("/", "-"), f"s{self.seed}"])
+        return self.path.rsplit("/", 1)[-1]
 
 
-def _grid(
-    exp: str,
-    maps: tuple[str, ...],
-    algos: tuple[str, ...],
-    steps: int,
-    shared: tuple[str, ...] = (),
-    sets: tuple[str, ...] = (),
-) -> list[Run]:
-    """Seed-major, so a partial pass has every map and algorithm at seed 0 first. ``shared``
-    algorithms are the benchmark's own runs, trained once and reported beside this grid's;
-    ``sets`` apply to this grid's runs only."""
-    return [
-        run
-        for s in SEEDS
-        for m in maps
-        for run in (
-            *(Run("benchmark", m, a, s, steps) for a in shared),
-            *(Run(exp, m, a, s, steps, sets=sets) for a in algos),
+def _text(value: object) -> str:
+    """A value as ``--set`` writes it (YAML's true as true, not True)."""
+    return value if isinstance(value, str) else json.dumps(value)
+
+
+def spec_runs(spec: SweepSpec) -> list[Run]:
+    """A sweep spec's trials as runs, in the spec's order."""
+    runs = []
+    for point in spec.points():
+        config = spec.config(point)
+        sets = tuple(f"{k}={_text(v)}" for k, v in point.items() if k not in _OWN_FIELDS)
+        runs.append(
+            Run(
+                spec.run_path(point),
+                config.map,
+                str(config.algo),
+                config.seed,
+                config.steps,
+                str(config.ablation),
+                sets,
+                spec.keep_resume,
+            )
         )
-    ]
+    return runs
 
 
-def _rode(map_name: str, seed: int, ablation: str = "none", interval: int = 5) -> Run:
-    """RODE at 1M steps; the default variant is the benchmark's own run (grids share it)."""
-    exp = "interval" if interval != 5 else "ablation" if ablation != "none" else "benchmark"
-    sets = (f"role_interval={interval}",) if interval != 5 else ()
-    return Run(exp, map_name, "rode", seed, 1_000_000, ablation=ablation, sets=sets)
-
-
-EXPERIMENTS: dict[str, list[Run]] = {
-    "repr": _grid("repr", REPR_MAPS, ("rode",), 50_000),
-    "benchmark": _grid("benchmark", HARD + SUPER_HARD, ("rode", "qmix"), 1_000_000),
-    "vdn": _grid("vdn", HARD + SUPER_HARD, ("vdn",), 1_000_000, shared=("rode", "qmix")),
-    "easy": _grid("easy", EASY, ("rode", "qmix", "vdn"), 1_000_000),
-    # The paper's ablation figure has QMIX beside the variants: the benchmark's QMIX runs.
-    "ablation": [
-        run
-        for s in SEEDS
-        for m in ABLATION_MAPS
-        for run in (
-            *(_rode(m, s, ablation=a) for a in ("none", *ABLATIONS)),
-            Run("benchmark", m, "qmix", s, 1_000_000),
-        )
-    ],
-    "td_lambda": _grid(
-        "td_lambda", TD_LAMBDA_MAPS, ("rode", "qmix"), 1_000_000, ("rode", "qmix"), TD_LAMBDA_SETS
-    ),
-    "interval": [_rode("3s_vs_5z", s, interval=c) for s in SEEDS for c in (3, 5, 7)],
-    "outliers": [
-        run
-        for s in SEEDS
-        for m in OUTLIER_MAPS
-        for run in (_rode(m, s), Run("outliers", m, "rode", s, 1_000_000, sets=GROW_K))
-    ],
-    "transfer": [
-        Run("transfer", "corridor", "rode", 0, 2_000_000, sets=TRANSFER_SETS, keep_checkpoint=True)
-    ],
-    # Seed-major with corridor first: the map the choices are about, and the one-choice cells
-    # (seed 0 only) that say which of the two matters there. MMM2 has no QMIX run yet.
-    "authors": [
-        run
-        for s in SEEDS
-        for m in AUTHORS_MAPS
-        for run in (
-            Run("authors", m, "rode", s, 1_000_000, sets=AUTHORS_SETS),
-            *(
-                Run("authors", m, "rode", s, 1_000_000, sets=sets, tag=tag)
-                for tag, sets in ONE_CHOICE.items()
-                if m == "corridor" and s == 0
-            ),
-            Run("authors" if m == "MMM2" else "benchmark", m, "qmix", s, 1_000_000),
-        )
-    ]
-    # Last, two diagnostics: neither choice with today's code (no-op out of k-means, dead
-    # agents' roles out of the role mixer), beside the first reproduction's corridor runs, which
-    # had neither; and the released code's spaces with plain Q-heads, which tells the spaces
-    # from the dot-product heads on corridor's close attack codes (benchmarks/attack_effects.py).
-    + [
-        Run("authors", "corridor", "rode", 0, 1_000_000, sets=NEITHER, tag="neither"),
-        Run("authors", "corridor", "rode", 0, 1_000_000, "no_repr", AUTHORS_SETS),
-    ],
-    "authors_transfer": [
-        Run(
-            "authors_transfer",
-            "corridor",
-            "rode",
-            0,
-            2_000_000,
-            sets=(*TRANSFER_SETS, *AUTHORS_SETS),
-            keep_checkpoint=True,
-        )
-    ],
-}
+EXPERIMENTS: dict[str, list[Run]] = {g: spec_runs(load_spec(SWEEPS / f"{g}.yaml")) for g in GRIDS}
 
 
 @dataclass(frozen=True)
@@ -264,18 +168,7 @@ class Queue:
         ]
 
     def run_dir(self, run: Run) -> Path:
-        return self.root / run.exp / run.name
-
-    def claim(self, run: Run) -> TextIO | None:
-        """Lock the run dir, or None if another queue (another shell, say) is training it."""
-        self.run_dir(run).mkdir(parents=True, exist_ok=True)
-        lock = (self.run_dir(run) / "queue.lock").open("a")
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            lock.close()
-            return None
-        return lock
+        return self.root / run.path
 
     def _latest(self, run: Run) -> int | None:
         try:
@@ -286,11 +179,7 @@ class Queue:
 
     def kept(self, run: Run) -> Path:
         """resume/: the checkpoint kept in the run dir (in git) for a later session."""
-        return self.run_dir(run) / "resume"
-
-    def kept_steps(self, run: Run) -> int | None:
-        kept = self.kept(run)
-        return int(read_metadata(kept)["env_steps"]) if kept.is_dir() else None
+        return self.run_dir(run) / RESUME
 
     def resume_ref(self, run: Run) -> str | None:
         """The registry's latest version, else the checkpoint kept in the run dir."""
@@ -300,46 +189,7 @@ class Queue:
 
     def done_steps(self, run: Run) -> int:
         """Env steps reached: the latest checkpoint's, or the last logged row's."""
-        steps = [self._latest(run) or 0, self.kept_steps(run) or 0]
-        metrics = self.run_dir(run) / "metrics.jsonl"
-        if metrics.exists() and (lines := metrics.read_text().splitlines()):
-            steps.append(int(json.loads(lines[-1])["env_steps"]))
-        return max(steps)
-
-    def command(self, run: Run, steps: int) -> list[str]:
-        cmd = [RODE, "train", "--local", "--map", run.map, "--algo", run.algo]
-        cmd += ["--ablation", run.ablation, "--seed", str(run.seed), "--steps", str(steps)]
-        cmd += ["--run-dir", str(self.run_dir(run)), "--name", run.name]
-        cmd += [*self.registry_args(), "--clustering", "inline"]
-        for s in (*COMMON_SETS, *run.sets):
-            cmd += ["--set", s]
-        ref = self.resume_ref(run)
-        return cmd + (["--resume", ref] if ref else [])
-
-    def keep_for_later(self, run: Run) -> None:
-        """After a child exits: the latest checkpoint into resume/ unless the run is done."""
-        if self._latest(run) is not None:
-            self.open_registry().gc(run.name, KEEP_VERSIONS)
-        if self.done_steps(run) >= run.steps and not run.keep_checkpoint:
-            shutil.rmtree(self.kept(run), ignore_errors=True)
-        else:
-            self.refresh_resume(run)
-
-    def refresh_resume(self, run: Run) -> None:
-        """The registry's latest checkpoint into resume/ if it is newer than the one there.
-
-        The queue calls this while its children train too, so a machine lost mid-run (a session
-        cut off, say) costs one checkpoint interval of training, not everything since the start.
-        """
-        latest, kept_steps = self._latest(run), self.kept_steps(run)
-        if latest is None or (kept_steps is not None and kept_steps >= latest):
-            return
-        kept = self.kept(run)
-        fresh = kept.with_name("resume.tmp")
-        shutil.rmtree(fresh, ignore_errors=True)
-        write_checkpoint(fresh, self.open_registry().load(f"{run.name}@latest"))
-        shutil.rmtree(kept, ignore_errors=True)
-        fresh.rename(kept)
+        return max(self._latest(run) or 0, run_dir_steps(self.run_dir(run)))
 
 
 def _runs(
@@ -405,91 +255,6 @@ def _measured_speeds(queue: Queue) -> dict[tuple[str, str], float]:
     return {key: float(np.median(v)) for key, v in seen.items()}
 
 
-def _last_progress(log: Path) -> str:
-    """The latest progress line of a child's log, for the queue's status line."""
-    if not log.exists():
-        return ""
-    with log.open("rb") as f:
-        f.seek(max(0, log.stat().st_size - 4096))
-        lines = [ln for ln in f.read().decode(errors="replace").splitlines() if "steps/s" in ln]
-    return lines[-1].strip() if lines else ""
-
-
-def cmd_run(args: argparse.Namespace) -> None:
-    deadline = time.time() + args.hours * 3600 if args.hours else float("inf")
-    queue: Queue = args.queue
-    grid = _runs(args.experiments, args.maps, args.seeds, args.algos)
-    pending = [r for r in grid if queue.done_steps(r) < _budget(r, args.steps)]
-    print(f"{len(pending)} runs to go; --parallel {args.parallel}", flush=True)
-    stopping = False
-
-    def stop(signum: int, _frame: object) -> None:
-        nonlocal stopping
-        stopping = True
-
-    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        _drive(queue, pending, args, deadline, lambda: stopping)
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-
-
-def _drive(
-    queue: Queue,
-    pending: list[Run],
-    args: argparse.Namespace,
-    deadline: float,
-    stopping: Callable[[], bool],
-) -> None:
-    """Keep ``--parallel`` children busy until the grid is done or it is time to stop."""
-    active: dict[subprocess.Popen, tuple[Run, TextIO]] = {}  # each child's run and lock
-    told: set[subprocess.Popen] = set()  # a second SIGTERM would kill a child mid-save
-    last_status = 0.0
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    while pending or active:
-        if stopping() or time.time() > deadline:
-            pending = []
-            for proc in active.keys() - told:
-                proc.send_signal(signal.SIGTERM)
-                told.add(proc)
-        while pending and len(active) < args.parallel and not stopping():
-            run = pending.pop(0)
-            lock = queue.claim(run)
-            if lock is None:
-                print(f"skip {run.name}: another queue is running it", flush=True)
-                continue
-            if queue.done_steps(run) >= _budget(run, args.steps):  # finished by another queue
-                lock.close()
-                continue
-            cmd = queue.command(run, _budget(run, args.steps))
-            print(f"start {run.name}{' (resume)' if '--resume' in cmd else ''}", flush=True)
-            with (queue.run_dir(run) / "train.log").open("a") as log:
-                # The child shares the lock, so it holds even if this queue is killed.
-                child = subprocess.Popen(
-                    cmd, stdout=log, stderr=log, env=env, cwd=ROOT, pass_fds=(lock.fileno(),)
-                )
-            active[child] = (run, lock)
-        time.sleep(2.0)
-        for run, _ in active.values():
-            queue.refresh_resume(run)
-        for proc in [p for p in active if p.poll() is not None]:
-            run, lock = active.pop(proc)
-            queue.keep_for_later(run)
-            lock.close()  # only once resume/ is written
-            steps = queue.done_steps(run)
-            print(f"exit {proc.returncode} {run.name} at {steps:,d} steps", flush=True)
-        if time.time() - last_status > STATUS_SECONDS and active:
-            for run, _ in active.values():
-                log = queue.run_dir(run) / "train.log"
-                print(f"  {run.name}: {_last_progress(log)}", flush=True)
-            last_status = time.time()
-
-
-def _budget(run: Run, cap: int | None) -> int:
-    return min(run.steps, cap) if cap else run.steps
-
-
 def cmd_report(args: argparse.Namespace) -> None:
     """``rode plot`` per experiment (per map for grids), results into benchmarks/results/."""
     queue: Queue = args.queue
@@ -551,7 +316,7 @@ def _checkpoints(queue: Queue, run: Run, every_version: bool) -> list[tuple[str,
     if records:
         chosen = records if every_version else records[:1]
         return [(r["ref"], int(r["metadata"]["env_steps"])) for r in chosen]
-    steps = queue.kept_steps(run)
+    steps = kept_steps(queue.run_dir(run))
     return [] if steps is None else [(str(queue.kept(run)), steps)]
 
 
@@ -661,7 +426,7 @@ def _medians_markdown(medians: list[dict]) -> str:
 
 
 def _table(head: list[str], rows: list[list[object]]) -> str:
-    lines = [head, ["---"] * len(head), *rows]
+    lines: list[list[object]] = [[*head], ["---"] * len(head), *rows]
     return "\n".join("| " + " | ".join(str(c) for c in cells) + " |" for cells in lines) + "\n"
 
 
@@ -760,21 +525,8 @@ def _wall_seconds(rows: list[dict], start: int = 0) -> float:
     return total
 
 
+SWEEP_COMMAND = "rode sweep benchmarks/sweeps/EXP.yaml --hours H --parallel 2"
 ALL_EXPERIMENTS = f"experiments (default: all): {', '.join(EXPERIMENTS)}"
-
-
-def _add_filters(p: argparse.ArgumentParser) -> None:
-    """The options that pick runs out of the named grids (list and run share them)."""
-    p.add_argument("--maps", nargs="+", help="only runs on these maps")
-    p.add_argument(
-        "--seeds", nargs="+", type=int, help="only these seeds (say, 0 everywhere first)"
-    )
-    p.add_argument(
-        "--algos",
-        nargs="+",
-        choices=tuple(Algo),
-        help="only these algorithms (say, the short QMIX runs where a session has an hour left)",
-    )
 
 
 def main() -> None:
@@ -785,15 +537,10 @@ def main() -> None:
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("list", help="each run's env steps against its budget")
     p.add_argument("experiments", nargs="*", metavar="EXP", help=ALL_EXPERIMENTS)
-    _add_filters(p)
+    p.add_argument("--maps", nargs="+", help="only runs on these maps")
+    p.add_argument("--seeds", nargs="+", type=int, help="only these seeds")
+    p.add_argument("--algos", nargs="+", choices=tuple(Algo), help="only these algorithms")
     p.set_defaults(func=cmd_list)
-    p = sub.add_parser("run", help="run or continue the grid's unfinished runs")
-    p.add_argument("experiments", nargs="+", choices=list(EXPERIMENTS))
-    p.add_argument("--parallel", type=int, default=2, help="runs at once (one core each)")
-    p.add_argument("--hours", type=float, help="stop every run (with a checkpoint) after this")
-    p.add_argument("--steps", type=int, help="cap every budget (a first pass)")
-    _add_filters(p)
-    p.set_defaults(func=cmd_run)
     p = sub.add_parser("report", help="figures and tables into benchmarks/results/reproduce")
     p.add_argument("experiments", nargs="*", metavar="EXP", help=ALL_EXPERIMENTS)
     p.add_argument("--out", type=Path, default=RESULTS)
@@ -807,7 +554,11 @@ def main() -> None:
         help="every registry version, not only the newest (a run's values over training)",
     )
     p.set_defaults(func=cmd_values)
+    p = sub.add_parser("run", help=f"retired: {SWEEP_COMMAND} trains a grid")
+    p.add_argument("rest", nargs=argparse.REMAINDER)
     args = ap.parse_args()
+    if args.cmd == "run":  # the queue this script had: its grids are sweep specs now
+        ap.error(f"run is retired: {SWEEP_COMMAND} trains or continues a grid")
     # (argparse rejects an empty nargs="*" list against choices, so these are checked here)
     if unknown := [e for e in args.experiments if e not in EXPERIMENTS]:
         ap.error(f"unknown experiment {unknown[0]!r}: choose from {', '.join(EXPERIMENTS)}")

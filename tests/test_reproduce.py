@@ -1,19 +1,25 @@
-"""The reproduction queue: its grids are valid configs, and it stops and continues losslessly."""
+"""The reproduction grids: sweep specs over committed run dirs. Their runs are valid configs,
+the runs they share agree, and ``rode sweep`` continues such a grid the way a later session
+would: finished runs are left alone, part-way ones go on from resume/, new ones start, and the
+``--hours`` deadline stops runs with a checkpoint there; ``report`` and ``values`` read it all."""
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
+import fcntl
 import importlib.util
 import json
 import sys
-import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from rode.checkpoint import read_metadata
-from rode.config import build_config, map_preset, parse_sets
+from services.registry import open_registry
+from services.sweep import parse_spec, run_sweep
+from services.sweep.spec import load_spec
+from services.sweep.storage import LOCK, RESUME, kept_steps
 
 ROOT = Path(__file__).resolve().parent.parent
 _spec = importlib.util.spec_from_file_location("reproduce", ROOT / "benchmarks" / "reproduce.py")
@@ -22,14 +28,37 @@ sys.modules["reproduce"] = reproduce
 _spec.loader.exec_module(reproduce)
 
 
-def test_every_grid_run_is_a_valid_config_with_a_unique_name() -> None:
+def test_every_grid_is_a_spec_whose_shared_runs_agree() -> None:
+    """Loading the specs checked every trial's config; a run dir named by several specs (the
+    benchmark's runs, the grids' baselines) must be the same run in each."""
+    configs: dict[str, dict[str, Any]] = {}
+    for grid in reproduce.GRIDS:
+        spec = load_spec(ROOT / "benchmarks" / "sweeps" / f"{grid}.yaml")
+        assert str(spec.run_dirs).endswith("/benchmarks/queue") and spec.name == grid
+        for point in spec.points():
+            config = spec.config(point).to_dict()
+            assert configs.setdefault(spec.run_path(point), config) == config, point
     runs = {r for grid in reproduce.EXPERIMENTS.values() for r in grid}
-    assert len({r.name for r in runs}) == len(runs)
-    for r in runs:
-        sets = dict(parse_sets([*reproduce.COMMON_SETS, *r.sets]))
-        overrides = {"algo": r.algo, "ablation": r.ablation, "seed": r.seed, "steps": r.steps}
-        config = build_config(r.map, map_preset(r.map), None, {**sets, **overrides})
-        assert config.map == r.map and config.steps == r.steps
+    assert len({r.name for r in runs}) == len({r.path for r in runs}) == len(configs)
+
+
+def test_a_part_way_run_continues_with_the_config_it_started_with() -> None:
+    """What is committed under benchmarks/queue: each run dir with a resume/ checkpoint goes on
+    under its spec with the config its run.json holds (keys added since take their defaults,
+    as ``rode train --resume`` gives them), from a checkpoint of that run."""
+    queue = reproduce.Queue(reproduce.QUEUE, reproduce.REGISTRY)
+    for grid in reproduce.GRIDS:
+        spec = load_spec(ROOT / "benchmarks" / "sweeps" / f"{grid}.yaml")
+        for point, run in zip(spec.points(), reproduce.EXPERIMENTS[grid], strict=True):
+            run_dir = queue.run_dir(run)
+            if not (run_dir / RESUME).is_dir() or not (run_dir / "run.json").exists():
+                continue
+            started = json.loads((run_dir / "run.json").read_text())["config"]
+            config = spec.config(point, started).to_dict()
+            assert {k: config[k] for k in started} == started, run_dir
+            kept = read_metadata(run_dir / RESUME)
+            assert kept["name"] == run.name and kept["config"]["seed"] == started["seed"]
+            assert queue.done_steps(run) >= kept["env_steps"]
 
 
 def test_grids_share_the_benchmark_runs_as_their_baseline() -> None:
@@ -41,7 +70,7 @@ def test_grids_share_the_benchmark_runs_as_their_baseline() -> None:
     beside_td = [r for r in td if r.exp == "benchmark"]
     assert len(c5) == 3 and len(baseline) == 12 and len(beside_vdn) == len(benchmark)
     assert len(beside_td) == 6 and all(r.sets == () for r in beside_td)
-    assert all(r.sets == reproduce.TD_LAMBDA_SETS for r in td if r.exp == "td_lambda")
+    assert all(r.sets == ("td_lambda=0.3",) for r in td if r.exp == "td_lambda")
     assert set(c5 + baseline + beside_vdn + beside_td) <= benchmark
     both = reproduce._runs(["benchmark", "interval"])
     assert len(both) == len(set(both)) == len(benchmark) + 6  # c=3 and c=7 runs only added
@@ -54,144 +83,116 @@ def test_grids_share_the_benchmark_runs_as_their_baseline() -> None:
     ]
     qmix = reproduce._runs(["td_lambda"], seeds=[2], algos=["qmix"])
     assert [r.name for r in qmix] == ["benchmark-qmix-6h_vs_8z-s2", "td_lambda-qmix-6h_vs_8z-s2"]
+    (transfer,) = reproduce.EXPERIMENTS["transfer"]
+    assert transfer.keep_checkpoint and transfer.steps == 2_000_000
+    assert transfer.sets[-1] == "last_action_input=false"
 
 
-def _queue(queue: object, **kw: object) -> None:
-    args = {
-        "queue": queue,
-        "experiments": ["toy"],
-        "parallel": 1,
-        "maps": None,
-        "seeds": None,
-        "algos": None,
-        "hours": None,
-        "steps": None,
-    }
-    reproduce.cmd_run(argparse.Namespace(**(args | kw)))
+# Runs of a few seconds: QMIX on the toy task, small batches, a row and a checkpoint often.
+TINY = {
+    "map": "toy/rendezvous",
+    "algo": "qmix",
+    "num_envs": 4,
+    "batch_size": 8,
+    "samples_per_insert": 4,
+    "eval_episodes": 2,
+    "log_interval": 200,
+    "checkpoint_interval": 200,
+}
+DONE, NEW, LOCKED = "toy/toy-done-s0", "toy/toy-new-s2", "toy/toy-locked-s3"
+PART = "toy/toy-part-s1"
+BUDGET = 400  # of the finished and the new run
+DEADLINE_S = 60  # the first session's: Tune and two trials take half of it to start on 2 cores
 
 
-def test_queue_stops_with_a_checkpoint_and_continues(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
-) -> None:
-    run = reproduce.Run(
-        "toy",
-        "toy/rendezvous",
-        "rode",
-        0,
-        400_000,
-        sets=("clustering_start_steps=1000", "eval_episodes=4", "log_interval=1000"),
+def _rows(run_dir: Path) -> list[dict[str, Any]]:
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def _grid(tmp_path: Path, trials: list[dict[str, Any]], **keys: Any) -> Any:
+    (tmp_path / "queue").mkdir(exist_ok=True)
+    return parse_spec(
+        {
+            "name": "toy",
+            "base": TINY,
+            "steps": BUDGET,
+            "run_dirs": str(tmp_path / "queue"),
+            "storage": str(tmp_path / "sweeps"),
+            "registry": f"file://{tmp_path}/registry",
+            "trials": trials,
+            **keys,
+        }
     )
-    monkeypatch.setitem(reproduce.EXPERIMENTS, "toy", [run])
-    queue = reproduce.Queue(tmp_path / "queue", f"file://{tmp_path}/registry")
-    run_dir = queue.run_dir(run)
-    metrics = run_dir / "metrics.jsonl"
 
-    def logged_twice() -> bool:  # stop once the run is under way, however loaded the machine
-        return metrics.exists() and len(metrics.read_text().splitlines()) >= 2
 
-    args = argparse.Namespace(parallel=1, steps=None)
-    reproduce._drive(queue, [run], args, deadline=float("inf"), stopping=logged_twice)
-    first = queue.done_steps(run)
-    assert 0 < first < run.steps
-    info = json.loads((run_dir / "run.json").read_text())
-    assert info["checkpoint"].startswith(run.name + "@")
-    fits = (run_dir / "role_fits.jsonl").read_text().splitlines()
-    assert json.loads(fits[0])["env_steps"] >= 1000
-    assert (run_dir / "resume").is_dir()  # what a later session resumes from
-    values = tmp_path / "values"
-    measure = {"experiments": ["toy"], "out": values, "every_version": False}
-    reproduce.cmd_values(argparse.Namespace(queue=queue, **measure))
-    (row,) = json.loads((values / "values.json").read_text())
-    assert row["run"] == run.name and row["env_steps"] == first and row["value_episodes"] == 32
-    assert (values / "values.png").stat().st_size > 0
+def test_a_grid_over_committed_run_dirs_continues_where_each_run_stands(
+    ray_session: None,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """A first session trains one run to its budget and stops another at the deadline; a
+    later one (the registry gone, the run dirs as git keeps them) runs the same grid with a
+    run added: the finished run is not trained again, the part-way one goes on from its
+    resume/ checkpoint, the new one starts at 0, and one that another sweep holds is skipped.
+    The part-way run's budget is set past where the deadline left it, so the test ends."""
+    queue = tmp_path / "queue"
+    done = {"seed": 0, "run": DONE}
+    first = _grid(
+        tmp_path, [done, {"seed": 1, "steps": 10**7, "run": PART}], time_budget_s=DEADLINE_S
+    )
+    run_sweep(first, quiet=True)
+    stopped = kept_steps(queue / PART)
+    assert stopped is not None and 0 < stopped < 10**7, "the deadline left no checkpoint"
+    assert _rows(queue / PART)[-1]["env_steps"] <= stopped
+    assert _rows(queue / DONE)[-1]["env_steps"] == BUDGET and not (queue / DONE / RESUME).exists()
+    done_rows = (queue / DONE / "metrics.jsonl").read_text()
+    part_rows = _rows(queue / PART)
+    (tmp_path / "registry").rename(tmp_path / "registry-of-the-first-machine")
 
-    # A later session: the registry is gone, the run dir (kept in git) is not.
-    later = reproduce.Queue(queue.root, f"file://{tmp_path}/registry2")
-    assert later.done_steps(run) == first
-    _queue(later, steps=first + 1000)  # continues where it stopped
-    assert later.done_steps(run) == first + 1000
-    log = capsys.readouterr().out
-    assert "(resume)" in log and "exit 0" in log
-    rows = [json.loads(x) for x in (run_dir / "metrics.jsonl").open()]
-    assert rows[-1]["env_steps"] == first + 1000
-    assert len(reproduce.open_registry(later.registry).list(run.name)) <= reproduce.KEEP_VERSIONS
+    later = [done, {"seed": 1, "steps": stopped + 400, "run": PART}, {"seed": 2, "run": NEW}]
+    later.append({"seed": 3, "run": LOCKED})
+    (queue / LOCKED).mkdir(parents=True)
+    with (queue / LOCKED / LOCK).open("a") as held:  # another sweep is training it
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        summary = run_sweep(_grid(tmp_path, later), quiet=True)
+    assert (queue / DONE / "metrics.jsonl").read_text() == done_rows
+    registry = open_registry(f"file://{tmp_path}/registry")
+    assert registry.list("toy-done-s0") == []  # not trained, so not saved again
+    resumed = _rows(queue / PART)
+    assert resumed[: len(part_rows)] == part_rows
+    after = resumed[len(part_rows)]["env_steps"]
+    with capsys.disabled():
+        print(f"part-way run: stopped at {stopped}, first row after resume at {after}")
+    assert stopped < after <= stopped + TINY["log_interval"]
+    assert resumed[-1]["env_steps"] == stopped + 400 and not (queue / PART / RESUME).exists()
+    assert [v["metadata"]["env_steps"] for v in registry.list("toy-part-s1")] == [stopped + 400]
+    assert [r["env_steps"] for r in _rows(queue / NEW)] == [200, 400]
+    assert not (queue / LOCKED / "metrics.jsonl").exists()
+    assert "unfinished" in capsys.readouterr().err  # the locked run is left for later
+    by_run = {row["trial"]: row for row in summary}
+    assert sorted(by_run) == ["toy-done-s0", "toy-new-s2", "toy-part-s1"]
+    assert all(row["finished"] for row in summary)
 
-    reproduce.cmd_values(argparse.Namespace(queue=later, **measure))
-    kept = json.loads((values / "values.json").read_text())  # the earlier row stays
-    assert [(r["run"], r["env_steps"]) for r in kept] == [
-        (run.name, first),
-        (run.name, first + 1000),
-    ]
-    both = reproduce.open_registry(queue.registry)  # now holds both versions
-    both.save(run.name, reproduce.open_registry(later.registry).load(f"{run.name}@latest"))
-    assert [s for _, s in reproduce._checkpoints(queue, run, every_version=False)] == [first + 1000]
-    every = reproduce._checkpoints(queue, run, every_version=True)
-    assert sorted(s for _, s in every) == [first, first + 1000]
-
-    finished = dataclasses.replace(run, steps=first + 1000)  # same name, budget reached
-    later.keep_for_later(finished)
-    assert not (run_dir / "resume").exists()
-
+    # reproduce.py reads the grid as it read the queue's runs.
+    monkeypatch.setitem(reproduce.EXPERIMENTS, "toy", reproduce.spec_runs(_grid(tmp_path, later)))
+    reader = reproduce.Queue(queue, f"file://{tmp_path}/registry")
     out = tmp_path / "results"
-    reproduce.cmd_report(argparse.Namespace(queue=later, experiments=["toy"], out=out))
-    (row,) = json.loads((out / "toy" / "runs.json").read_text())
-    assert row["env_steps"] == first + 1000 and row["fit_env_steps"] >= 1000
-    assert row["role_action_spaces"].startswith("{")
-    assert run.name in (out / "toy" / "summary.md").read_text()
-    assert (out / "toy" / "learning_curves.json").exists()
+    reproduce.cmd_report(argparse.Namespace(queue=reader, experiments=["toy"], out=out))
+    table = {row["run"]: row for row in json.loads((out / "toy" / "runs.json").read_text())}
+    assert {name: row["env_steps"] for name, row in table.items()} == {
+        "toy-done-s0": BUDGET,
+        "toy-part-s1": stopped + 400,
+        "toy-new-s2": BUDGET,
+    }
     assert (out / "toy" / "learning_curves.png").stat().st_size > 0
-
-
-# Stands in for ``rode train``: saves two checkpoints, then trains on until it is stopped.
-_CHECKPOINTING_CHILD = """
-import sys, time
-from rode.checkpoint import Checkpoint
-from services.registry import open_registry
-registry = open_registry(sys.argv[1])
-for steps in (1000, 2000):
-    registry.save(sys.argv[2], Checkpoint({"env_steps": steps}))
-time.sleep(600)
-"""
-
-
-def test_resume_follows_each_checkpoint_while_the_child_trains(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """A machine lost mid-run (no SIGTERM, no exit) still leaves the last checkpoint in git."""
-    run = reproduce.Run("toy", "toy/rendezvous", "rode", 0, 10_000)
-    queue = reproduce.Queue(tmp_path / "queue", f"file://{tmp_path}/registry")
-    child = [sys.executable, "-c", _CHECKPOINTING_CHILD, queue.registry, run.name]
-    monkeypatch.setattr(reproduce.Queue, "command", lambda self, run, steps: child)
-    resume = queue.run_dir(run) / "resume"
-    seen: list[int] = []  # resume/'s steps at each look, all while the child runs
-
-    def resume_has_the_last_checkpoint() -> bool:
-        if resume.is_dir():
-            seen.append(int(read_metadata(resume)["env_steps"]))
-        return seen[-1:] == [2000]
-
-    args = argparse.Namespace(parallel=1, steps=None)
-    deadline = time.time() + 120  # the fallback: without the copy, only the exit writes resume/
-    reproduce._drive(queue, [run], args, deadline, stopping=resume_has_the_last_checkpoint)
-    assert seen[-1:] == [2000] and seen == sorted(seen)
-    assert int(read_metadata(resume)["env_steps"]) == 2000
-
-
-def test_a_run_another_queue_holds_is_skipped_not_trained_twice(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    run = reproduce.Run("toy", "toy/rendezvous", "rode", 0, 1000)
-    queue = reproduce.Queue(tmp_path / "queue", f"file://{tmp_path}/registry")
-    other = queue.claim(run)  # what a second shell's queue holds while it trains the run
-    assert other is not None and queue.claim(run) is None
-    args = argparse.Namespace(parallel=1, steps=None)
-    reproduce._drive(queue, [run], args, deadline=float("inf"), stopping=lambda: False)
-    assert f"skip {run.name}: another queue is running it" in capsys.readouterr().out
-    assert not (queue.run_dir(run) / "train.log").exists()
-    other.close()
-    again = queue.claim(run)
-    assert again is not None  # free once the other queue lets go
-    again.close()
+    measure = {"experiments": ["toy"], "out": out, "every_version": False}
+    reproduce.cmd_values(argparse.Namespace(queue=reader, **measure))
+    values = json.loads((out / "values.json").read_text())
+    assert sorted((r["run"], r["env_steps"]) for r in values) == [
+        ("toy-new-s2", BUDGET),
+        ("toy-part-s1", stopped + 400),
+    ]  # the finished run's checkpoint is in the first machine's registry
 
 
 def test_list_defaults_to_every_experiment_and_names_an_unknown_one(
@@ -215,6 +216,12 @@ def test_list_defaults_to_every_experiment_and_names_an_unknown_one(
     with pytest.raises(SystemExit) as exit_:
         reproduce.main()
     assert exit_.value.code == 2 and "unknown experiment 'nope'" in capsys.readouterr().err
+    monkeypatch.setattr(sys, "argv", [*root, "run", "authors", "--parallel", "2"])
+    with pytest.raises(SystemExit) as exit_:
+        reproduce.main()
+    assert (
+        exit_.value.code == 2 and "rode sweep benchmarks/sweeps/EXP.yaml" in capsys.readouterr().err
+    )
 
 
 def test_milestones_quote_the_latest_test_before_each_budget_and_the_first_solved_step() -> None:

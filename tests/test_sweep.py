@@ -199,6 +199,14 @@ def test_a_killed_driver_resumes_without_retraining_finished_trials(
         ({"sceduler": {"kind": "asha"}}, "unknown key 'sceduler'"),
         ({"num_samples": "4"}, "num_samples='4': expected int"),
         ({"search": {"td_lambda": {"uniform": [0.5, 1.5]}}}, "td_lambda=1.5: must be in [0, 1]"),
+        ({"trials": [{"seed": 0, "run": "a"}]}, "trials[0].run: names a run dir, so the spec"),
+        ({"grid": GRID, "trials": [{"seed": 2}]}, "trials[0].seed: also in grid or search"),
+        ({"run_dirs": "q", "trials": [{"run": "x/{mapp}"}]}, "run 'x/{mapp}': no 'mapp'"),
+        ({"run_dirs": "nowhere", "trials": [{"run": "x"}]}, "run_dirs: no directory"),
+        ({"run_dirs": "q", "grid": GRID, "trials": [{"run": "x-{seed}"}]}, "share a run dir"),
+        ({"run_dirs": "q", "search": {"lr": {"uniform": [0, 1]}}}, "trials known up front"),
+        ({"run_dirs": "q", "storage": "s3://bucket/sweeps"}, "must be local paths"),
+        ({"trials": [{"seed": "zero"}]}, "seed='zero': expected int"),
         pytest.param(
             {"callbacks": ["mlflow"]},
             "callbacks: mlflow is not installed (pip install mlflow)",
@@ -216,6 +224,53 @@ def test_a_bad_spec_is_refused_in_one_line_before_any_trial(
     assert err.count("\n") == 1 and err.startswith("rode sweep: error: "), err
     assert message in err, err
     assert not (tmp_path / "sweeps").exists()
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (["--hours", "0"], "time_budget_s=0.0: must be positive"),
+        (["--parallel", "-1"], "max_concurrent=-1: must be positive"),
+    ],
+)
+def test_hours_and_parallel_set_the_spec_keys_and_are_checked_as_them(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], options: list[str], message: str
+) -> None:
+    spec_path = tmp_path / "s.yaml"
+    spec_path.write_text(yaml.safe_dump(_spec(tmp_path)))
+    assert main(["sweep", str(spec_path), *options]) == 2
+    assert message in capsys.readouterr().err
+    assert main(["sweep", "--report", str(tmp_path), "--hours", "1"]) == 2
+    assert "--hours and --parallel go with a SPEC" in capsys.readouterr().err
+
+
+def test_trials_run_at_every_grid_combination_in_the_spec_order(tmp_path: Path) -> None:
+    """A grid that is no product: seed-major, a baseline beside each variant, its run dirs
+    named by templates of the trial's values (as benchmarks/sweeps/ has them)."""
+    (tmp_path / "queue").mkdir()
+    spec = parse_spec(
+        _spec(
+            tmp_path,
+            grid={"seed": [0, 1], "td_lambda": [0.0]},
+            trials=[
+                {"algo": "qmix", "run": "base/qmix-s{seed}"},
+                {"algo": "vdn", "lr": 1e-3, "run": "lr/vdn-{lr}-s{seed}"},
+            ],
+            run_dirs=str(tmp_path / "queue"),
+        )
+    )
+    points = spec.points()
+    assert [(p["seed"], p["algo"]) for p in points] == [
+        (0, "qmix"),
+        (0, "vdn"),
+        (1, "qmix"),
+        (1, "vdn"),
+    ]
+    assert [spec.run_path(p) for p in points[:2]] == ["base/qmix-s0", "lr/vdn-0.001-s0"]
+    assert spec.trial_name(points[1]) == "vdn-0.001-s0"  # the run dir's name
+    assert spec.varied == ["seed", "td_lambda", "algo", "lr"]
+    assert spec.config(points[1]).lr == 1e-3 and spec.config(points[0]).lr != 1e-3
+    assert spec.run_dirs == str(tmp_path / "queue")
 
 
 def test_a_search_space_is_checked_at_its_ends(tmp_path: Path) -> None:

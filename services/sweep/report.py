@@ -5,7 +5,8 @@ rate and the first env step at which it reached a test win rate of 0.9 (and the 
 when that is another). Each trial's run dir has its learning curve and role usage, drawn by
 ``rode.plots`` as ``rode train`` draws them (by the trial at its end, else here); the sweep dir
 gets the curves of all trials, seeds of the same values in one band (``rode plot``'s figure).
-Tune's own loggers put the TensorBoard event files in each trial's directory.
+Tune's own loggers put the TensorBoard event files in each trial's directory. A sweep over
+committed run dirs (``run_dirs``) is reported from those, a row per trial of its spec.
 """
 
 from __future__ import annotations
@@ -59,8 +60,13 @@ def _values(rows: list[dict[str, Any]], key: str) -> list[float]:
     return [float(r[key]) for r in rows if isinstance(r.get(key), int | float)]
 
 
-def trial_row(spec: SweepSpec, sweep_dir: str, trial_id: str, run: Run) -> dict[str, Any]:
-    """What the report says of one trial (``run``, read from ``sweep_dir/trial_id/run``)."""
+def _varied(spec: SweepSpec, run: Run) -> dict[str, Any]:
+    """A trial's values of the spec's varied keys (None for a key newer than its run)."""
+    return {k: run.info["config"].get(k) for k in spec.varied}
+
+
+def trial_row(spec: SweepSpec, trial_id: str, run: Run, run_dir: str) -> dict[str, Any]:
+    """What the report says of one trial (``run``, read from ``run_dir``)."""
     rows, config = run.rows, run.info["config"]
     wins = _values(rows, TEST_WIN)
     env_steps = rows[-1]["env_steps"] if rows else 0
@@ -68,7 +74,7 @@ def trial_row(spec: SweepSpec, sweep_dir: str, trial_id: str, run: Run) -> dict[
     row: dict[str, Any] = {
         "trial": run.name,
         "trial_id": trial_id,
-        "config": {k: config[k] for k in spec.varied},
+        "config": _varied(spec, run),
         "env_steps": env_steps,
         "finished": finished,
         "final_test_win": wins[-1] if wins else None,
@@ -77,7 +83,7 @@ def trial_row(spec: SweepSpec, sweep_dir: str, trial_id: str, run: Run) -> dict[
             (r["env_steps"] for r in rows if (r.get(TEST_WIN) or 0) >= SOLVED), None
         ),
         "checkpoint": run.info.get("checkpoint") if finished else None,  # its registry ref
-        "run_dir": f"{sweep_dir.rstrip('/')}/{trial_id}/{RUN_DIR}",
+        "run_dir": run_dir,
     }
     if spec.metric != TEST_WIN:
         metric = _values(rows, spec.metric)
@@ -143,7 +149,8 @@ def _plot_sweep(spec: SweepSpec, runs: list[Run], out: Path, written: list[Path]
     from rode.plots import plot_seed_curves
 
     shared = [k for k in spec.varied if k not in ("seed", "map")]
-    labels = [", ".join(f"{k}={r.info['config'][k]}" for k in shared) or spec.name for r in runs]
+    values = [_varied(spec, r) for r in runs]
+    labels = [", ".join(f"{k}={v[k]}" for k in shared) or spec.name for v in values]
     curves = learning_curves(runs, labels)
     if curves:
         maps = {r.info["map"] for r in runs}
@@ -152,17 +159,25 @@ def _plot_sweep(spec: SweepSpec, runs: list[Run], out: Path, written: list[Path]
         written.append(out)
 
 
+def _run_dirs(spec: SweepSpec, sweep_dir: str, local: Path) -> dict[str, tuple[Path, str]]:
+    """Each trial's run dir, here and as the report names it: the spec's own under
+    ``run_dirs``, else the one in each trial's directory of the sweep dir."""
+    if spec.run_dirs is not None:
+        paths = [spec.run_path(p) for p in spec.points()]
+        return {r: (Path(spec.run_dirs) / r, f"{spec.run_dirs}/{r}") for r in paths}
+    where = sweep_dir.rstrip("/")
+    trials = sorted(d.name for d in local.iterdir() if d.is_dir())
+    return {t: (local / t / RUN_DIR, f"{where}/{t}/{RUN_DIR}") for t in trials}
+
+
 def write_report(sweep_dir: str, quiet: bool = False) -> list[dict[str, Any]]:
     """Write summary.json, summary.md and the plots into ``sweep_dir``; returns the rows."""
     sweep_dir = absolute(sweep_dir)
     spec = read_spec(sweep_dir)
     with _local_view(sweep_dir) as (local, written):
-        runs = {
-            d.name: load_run(d / RUN_DIR)
-            for d in sorted(local.iterdir())
-            if (d / RUN_DIR / "metrics.jsonl").is_file()
-        }
-        rows = [trial_row(spec, sweep_dir, trial_id, run) for trial_id, run in runs.items()]
+        dirs = _run_dirs(spec, sweep_dir, local)
+        runs = {t: load_run(d) for t, (d, _) in dirs.items() if (d / "metrics.jsonl").is_file()}
+        rows = [trial_row(spec, t, run, dirs[t][1]) for t, run in runs.items()]
         for row, run in zip(rows, runs.values(), strict=True):
             if not row["finished"]:
                 _plot_trial(run, written)

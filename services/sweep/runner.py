@@ -3,18 +3,26 @@
 The time budget is not Tune's ``time_budget_s``: that ends the running trials as finished, so
 ``Tuner.restore`` would never continue them. Instead the budget interrupts the run the way
 Ctrl-C does (Tune stops on SIGUSR1 as on SIGINT), which keeps unfinished trials resumable.
+
+A sweep over committed run dirs (``run_dirs``) keeps its state in them, not in Tune: each
+``rode sweep SPEC`` starts Tune afresh and every trial continues from its run dir, and the
+time budget is a deadline the trials keep themselves, each stopping with a checkpoint there
+(``services.sweep.trial``), as the reproduction queue's runs did on SIGTERM.
 """
 
 from __future__ import annotations
 
-import math
+import fcntl
 import os
+import shutil
 import signal
 import sys
 import threading
+import time
 from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 from services.distributed.driver import connect_ray  # first: it sets RAY_AUTH_MODE for ray
@@ -25,18 +33,22 @@ from ray.tune.schedulers import ASHAScheduler
 from ray.tune.schedulers.trial_scheduler import TrialScheduler
 
 from services.sweep.report import write_report
-from services.sweep.spec import SpecError, SweepSpec, absolute, trial_points
-from services.sweep.storage import read_spec, write_spec
+from services.sweep.spec import POINT, SpecError, SweepSpec, absolute, trial_points
+from services.sweep.storage import read_spec, run_dir_steps, write_spec
 from services.sweep.trial import train_trial
 
 KEEP_CHECKPOINTS = 2  # per trial: the newest ones; the final one is in the registry as well
 # Keeping few checkpoints makes Tune snapshot its state whenever a trial has saved that many,
 # which is what keeps a killed sweep resumable; Tune warns of it at each one, which is noise.
 os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
+# A trial over a committed run dir may end with no row (its run dir held by another sweep, the
+# deadline past before it started), and any trial's first rows may come before its first
+# evaluation: neither has the metric, which Tune would otherwise take for a broken trainable.
+os.environ.setdefault("TUNE_DISABLE_STRICT_METRIC_CHECKING", "1")
 
 
 def _param_space(spec: SweepSpec) -> dict[str, Any]:
-    space: dict[str, Any] = {k: tune.grid_search(v) for k, v in spec.grid.items()}
+    space: dict[str, Any] = {POINT: tune.grid_search(spec.points())}  # in the spec's order
     for key, dist in spec.search.items():
         ((kind, args),) = dist.items()
         space[key] = tune.choice(args) if kind == "choice" else getattr(tune, kind)(*args)
@@ -76,8 +88,8 @@ def _trial_dirname(trial: Any) -> str:
     return str(trial.trial_id)
 
 
-def _trainable(spec: SweepSpec) -> Any:
-    fn = tune.with_parameters(train_trial, spec=spec)
+def _trainable(spec: SweepSpec, deadline: float | None = None) -> Any:
+    fn = tune.with_parameters(train_trial, spec=spec, deadline=deadline)
     return tune.with_resources(fn, {"cpu": spec.cpus_per_trial})
 
 
@@ -101,32 +113,66 @@ def _time_budget(seconds: float | None) -> Iterator[None]:
 
 def _fit(tuner: tune.Tuner, spec: SweepSpec, sweep_dir: str) -> None:
     """Run ``tuner`` within the time budget; say how to go on if trials are left."""
-    with _time_budget(spec.time_budget_s):
+    with _time_budget(None if spec.run_dirs else spec.time_budget_s):
         tuner.fit()
     # The saved state, not the fit's results: Tune ends the trials of an interrupted run in
     # memory, while the state keeps them unfinished for Tuner.restore.
     status = Counter(t.status for t in tune.ExperimentAnalysis(sweep_dir).trials)
-    trials = math.prod(len(v) for v in spec.grid.values()) * spec.num_samples
-    if left := trials - status["TERMINATED"] - status["ERROR"]:
-        say = f"{left} trial(s) unfinished; continue with rode sweep --resume {sweep_dir}"
-        print(f"rode sweep: {say}", file=sys.stderr)
+    if spec.run_dirs is not None:
+        budgets = {spec.run_path(p): spec.config(p).steps for p in spec.points()}
+        left = sum(run_dir_steps(Path(spec.run_dirs) / r) < n for r, n in budgets.items())
+        again, retry = f"the same command continues them from {spec.run_dirs}", "the same command"
+    else:
+        left = len(spec.points()) * spec.num_samples - status["TERMINATED"] - status["ERROR"]
+        again = f"continue with rode sweep --resume {sweep_dir}"
+        retry = "--resume"
+    if left:
+        print(f"rode sweep: {left} trial(s) unfinished; {again}", file=sys.stderr)
     if failed := status["ERROR"]:
-        print(f"rode sweep: {failed} trial(s) failed; --resume retries them", file=sys.stderr)
+        print(f"rode sweep: {failed} trial(s) failed; {retry} retries them", file=sys.stderr)
+
+
+@contextmanager
+def _sole_driver(spec: SweepSpec) -> Iterator[None]:
+    """A sweep over run dirs clears its Tune state when it starts: not while another driver
+    of the same sweep is using it (a lock beside the sweep dir)."""
+    if spec.run_dirs is None:
+        yield
+        return
+    Path(spec.storage).mkdir(parents=True, exist_ok=True)
+    with open(f"{spec.sweep_dir}.lock", "a") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise SpecError(f"another rode sweep is running {spec.name} ({lock.name})") from None
+        yield
 
 
 def run_sweep(
     spec: SweepSpec, ray_address: str | None = None, quiet: bool = False
 ) -> list[dict[str, Any]]:
     """Run every trial of ``spec``; returns the report's rows (also written to the sweep dir)."""
-    if tune.Tuner.can_restore(spec.sweep_dir):
+    if spec.run_dirs is not None and not Path(spec.run_dirs).is_dir():
+        # a relative one read from another directory, say: the grid would start over there
+        raise SpecError(f"run_dirs: no directory {spec.run_dirs} (run from the repo root?)")
+    if spec.run_dirs is None and tune.Tuner.can_restore(spec.sweep_dir):
         raise SpecError(
             f"{spec.sweep_dir} already holds sweep {spec.name!r}: continue it with"
             f" --resume {spec.sweep_dir}, or give the spec another name or storage"
         )
+    with _sole_driver(spec):
+        return _run(spec, ray_address, quiet)
+
+
+def _run(spec: SweepSpec, ray_address: str | None, quiet: bool) -> list[dict[str, Any]]:
+    started = time.time()
     connect_ray(ray_address)
+    if spec.run_dirs is not None:  # Tune's state is scratch: the run dirs hold the trials'
+        shutil.rmtree(spec.sweep_dir, ignore_errors=True)
     write_spec(spec)
+    budget = spec.time_budget_s if spec.run_dirs is not None else None
     tuner = tune.Tuner(
-        _trainable(spec),
+        _trainable(spec, budget and started + budget),
         param_space=_param_space(spec),
         tune_config=tune.TuneConfig(
             metric=spec.metric,
@@ -158,6 +204,8 @@ def resume_sweep(
     go on from their last checkpoint, trials never started start."""
     sweep_dir = absolute(sweep_dir)
     spec = read_spec(sweep_dir)
+    if spec.run_dirs is not None:
+        return run_sweep(spec, ray_address, quiet)
     if not tune.Tuner.can_restore(sweep_dir):
         raise SpecError(f"{sweep_dir}: no Tune experiment to resume (was it ever started?)")
     connect_ray(ray_address)

@@ -2,9 +2,16 @@
 
 A spec is a YAML (or JSON) mapping; ``SweepSpec`` lists every key. ``base`` holds any
 ``rode train`` config keys (and ``map``); ``grid`` gives each key a list of values (every
-combination runs), ``search`` a distribution (``{uniform: [a, b]}``, ``{loguniform: [a, b]}``
-or ``{choice: [...]}``) sampled ``num_samples`` times per grid point. Every key of the spec and
+combination runs), ``trials`` a list of trials' own values, each run at every grid combination
+(for grids that are no product: a baseline beside its variants, a cell on one map only), and
+``search`` a distribution (``{uniform: [a, b]}``, ``{loguniform: [a, b]}`` or
+``{choice: [...]}``) sampled ``num_samples`` times per grid point. Every key of the spec and
 every trial's config is checked here, before Ray starts, so a typo costs no trial.
+
+With ``run_dirs`` (a local path, kept in git) each trial trains in its own run dir there,
+``<run_dirs>/<run>`` (``run`` in a trial entry: a template of the trial's values, e.g.
+``benchmark/benchmark-qmix-{map}-s{seed}``), and that dir, not Tune's state, is what carries
+it across sessions and machines (``services.sweep.trial``): the same command continues it.
 
 Nothing here imports Ray or torch: ``rode sweep --help`` and spec errors answer at once.
 """
@@ -27,6 +34,8 @@ from rode.envs.registry import UnknownEnvError
 from services.commands.train import DEFAULT_MAP, DEFAULT_REGISTRY
 
 TEST_WIN = "test_battle_won_mean"
+POINT = "point"  # the Tune parameter holding a trial's grid and trials values
+RUN_KEY = "run"  # in a trial entry: its run dir under run_dirs
 SEARCH_KINDS = ("uniform", "loguniform", "choice")
 CALLBACKS = {"mlflow": "mlflow", "wandb": "wandb"}  # spec name -> the package it needs
 
@@ -64,27 +73,52 @@ class SweepSpec:
     artifacts: str | None = None
     callbacks: list[str] = field(default_factory=list)
     max_failures: int = 0  # retries of a failed trial within one run (--resume retries too)
+    trials: list[dict[str, Any]] = field(default_factory=list)  # each at every grid combination
+    run_dirs: str | None = None  # trials live in run dirs here (see the module docstring)
+    keep_resume: bool = False  # a finished trial keeps its run dir's resume/ (it is evaluated)
 
     @property
     def varied(self) -> list[str]:
         """The keys the trials differ in, in the spec's order."""
-        return [*self.grid, *self.search]
+        entries = [k for entry in self.trials for k in entry if k != RUN_KEY]
+        return list(dict.fromkeys([*self.grid, *entries, *self.search]))
+
+    def points(self) -> list[dict[str, Any]]:
+        """Every grid combination with every trial entry, the first grid key slowest: the
+        trials Tune runs, in this order (a partial pass of a seed-major grid has seed 0)."""
+        combos = itertools.product(*self.grid.values())
+        grid = [dict(zip(self.grid, combo, strict=True)) for combo in combos]
+        return [{**combo, **entry} for combo in grid for entry in self.trials or [{}]]
 
     @property
     def sweep_dir(self) -> str:
         """Where Tune keeps this sweep: ``storage/name``."""
         return f"{self.storage.rstrip('/')}/{self.name}"
 
-    def config(self, params: dict[str, Any]) -> Config:
-        """A trial's config: the map's preset, ``base``, ``steps``, then the trial's values."""
-        sets = {**self.base, **({"steps": self.steps} if self.steps else {}), **params}
-        map_name = str(sets.pop("map", DEFAULT_MAP))
-        return build_config(map_name, map_preset(map_name), sets=sets)
+    def config(self, params: dict[str, Any], resumed: dict[str, Any] | None = None) -> Config:
+        """A trial's config: the map's preset, ``base``, ``steps``, then the trial's values;
+        on a ``resumed`` checkpoint's config instead of the preset, as ``rode train --resume``
+        builds it (a default changed since then does not change a run half-way)."""
+        values = {k: v for k, v in params.items() if k != RUN_KEY}
+        sets = {**self.base, **({"steps": self.steps} if self.steps else {}), **values}
+        resumed = resumed or {}
+        map_name = str(sets.pop("map", resumed.get("map", DEFAULT_MAP)))
+        preset = {**map_preset(map_name), **{k: v for k, v in resumed.items() if k != "map"}}
+        return build_config(map_name, preset, sets=sets)
+
+    def run_path(self, params: dict[str, Any]) -> str:
+        """A trial's run dir under ``run_dirs``: its ``run`` template filled in, else its name."""
+        template = params.get(RUN_KEY)
+        return str(template).format(**params) if template else self.trial_name(params)
 
     def trial_name(self, params: dict[str, Any]) -> str:
-        """The registry name of a trial: ``<sweep>-<map>-<algo>-s<seed>-<hash of its values>``."""
+        """The registry name of a trial: its run dir's name where its entry names one, else
+        ``<sweep>-<map>-<algo>-s<seed>-<hash of its values>``."""
+        if params.get(RUN_KEY):
+            return Path(self.run_path(params)).name
         config = self.config(params)
-        values = json.dumps({k: params[k] for k in self.varied}, sort_keys=True, default=str)
+        varied = {k: params[k] for k in self.varied if k in params}
+        values = json.dumps(varied, sort_keys=True, default=str)
         digest = hashlib.sha1(values.encode()).hexdigest()[:6]
         env = re.sub(r"[^A-Za-z0-9._-]+", "-", config.map)  # toy/rendezvous, rllib:m:Env
         return f"{self.name}-{env}-{config.algo}-s{config.seed}-{digest}"
@@ -191,6 +225,16 @@ def _check_options(spec: SweepSpec) -> None:
             raise SpecError(f"grid.{key}: no values")
         if key in spec.search:
             raise SpecError(f"{key}: both in grid and in search")
+    for i, entry in enumerate(spec.trials):
+        if twice := [k for k in entry if k in spec.grid or k in spec.search]:
+            raise SpecError(f"trials[{i}].{twice[0]}: also in grid or search")
+        if RUN_KEY in entry and spec.run_dirs is None:
+            raise SpecError(f"trials[{i}].{RUN_KEY}: names a run dir, so the spec needs run_dirs")
+    if spec.run_dirs is not None:
+        if "://" in f"{spec.run_dirs} {spec.storage}":
+            raise SpecError("run_dirs: the run dirs and storage must be local paths")
+        if spec.search or spec.num_samples != 1:
+            raise SpecError("run_dirs: a run dir per trial needs trials known up front (no search)")
     if spec.scheduler is not None:
         s = spec.scheduler
         if s.kind != "asha":
@@ -205,14 +249,12 @@ def _check_options(spec: SweepSpec) -> None:
 
 
 def trial_points(spec: SweepSpec) -> list[dict[str, Any]]:
-    """Every grid combination, each with every representative value of each search key
-    (the others at their first): the configs that must build before a trial starts."""
-    grid = [
-        dict(zip(spec.grid, combo, strict=True)) for combo in itertools.product(*spec.grid.values())
-    ]
+    """Every point (grid combination and trial entry), each with every representative value
+    of each search key (the others at their first): the configs that must build before a
+    trial starts."""
     first = {k: _search_values(v)[0] for k, v in spec.search.items()}
     points = []
-    for combo in grid:
+    for combo in spec.points():
         points.append({**combo, **first})
         for key, space in spec.search.items():
             points.extend({**combo, **first, key: value} for value in _search_values(space)[1:])
@@ -244,15 +286,24 @@ def parse_spec(data: Any, default_name: str | None = None) -> SweepSpec:
         storage=absolute(spec.storage),
         registry=absolute(spec.registry, file_url=True),
         artifacts=spec.artifacts and absolute(spec.artifacts),
+        run_dirs=spec.run_dirs and absolute(spec.run_dirs),
     )
     _check_options(spec)
-    budget = []
+    budget, run_paths = [], set()
     for point in trial_points(spec):
+        if RUN_KEY in point:
+            try:
+                spec.run_path(point)
+            except (KeyError, IndexError, ValueError) as exc:  # a value the trial has not
+                raise SpecError(f"trial {point}: run {point[RUN_KEY]!r}: no {exc}") from None
         try:
             budget.append(spec.config(point).steps)
+            run_paths.add(spec.run_path(point))
             validate_name(spec.trial_name(point), "trial name")
         except (ConfigError, UnknownEnvError, RegistryError) as exc:
             raise SpecError(f"trial {point}: {exc}" if point else str(exc)) from None
+    if spec.run_dirs is not None and len(run_paths) < len(spec.points()):
+        raise SpecError("trials: two trials would share a run dir (let run name their values)")
     if spec.scheduler is not None and spec.scheduler.grace_period >= max(budget):
         raise SpecError(
             f"scheduler.grace_period={spec.scheduler.grace_period}: must be below the step "
@@ -261,10 +312,13 @@ def parse_spec(data: Any, default_name: str | None = None) -> SweepSpec:
     return spec
 
 
-def load_spec(path: str | Path) -> SweepSpec:
-    """A spec file (YAML or JSON); its name defaults to the file's stem."""
+def load_spec(path: str | Path, overrides: dict[str, Any] | None = None) -> SweepSpec:
+    """A spec file (YAML or JSON) with ``overrides`` of its keys (the command line's); its
+    name defaults to the file's stem."""
     try:
         data = read_file(path)
     except ConfigError as exc:
         raise SpecError(str(exc).replace("config file", "sweep spec", 1)) from None
+    if isinstance(data, dict) and overrides:
+        data = {**data, **overrides}
     return parse_spec(data, Path(path).stem)

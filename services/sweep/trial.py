@@ -7,27 +7,47 @@ from it also gets back its metrics exactly up to the checkpoint. The run dir its
 (metrics.jsonl, run.json, plots) lies in the trial's working directory, which Tune copies into
 the trial's directory under the sweep's storage (``<trial>/run``). The checkpoint at the step
 budget also goes to the registry, as ``rode train`` does, named after the trial's config.
+
+A spec with ``run_dirs`` keeps each trial in its own run dir there instead, kept in git and
+so carried to another machine: every checkpoint replaces the run dir's ``resume/`` (the
+queue's memory, lost at most one checkpoint interval of), a trial continues from it, one at
+its budget is not trained again, and at the sweep's deadline a trial stops with a checkpoint
+there. Tune's own state is then scratch: the same ``rode sweep SPEC`` continues the grid.
 """
 
 from __future__ import annotations
 
+import fcntl
 import os
 import shutil
+import sys
 import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from ray import tune
 
 from rode.checkpoint import Checkpoint, read_checkpoint, write_checkpoint
+from rode.config import Config
 from rode.local_trainer import LocalTrainer
 from rode.reporting import RUN_FILES, rotate_run_files, trim_run_files
+from rode.training_loop import CheckpointSink, RowHook
 from services.clustering import make_clusterer
 from services.registry import Registry, open_registry
-from services.sweep.spec import SweepSpec
-from services.sweep.storage import RUN_DIR
+from services.sweep.spec import POINT, SweepSpec
+from services.sweep.storage import LOCK, RESUME, RUN_DIR, last_row, run_dir_steps
 
 MODEL_DIR = "model"  # in a reported checkpoint: the rode checkpoint
+
+
+def _register(registry: Registry, name: str, ckpt: Checkpoint) -> str:
+    """The final checkpoint into the registry; its reference."""
+    win = ckpt.metadata.get("test_battle_won_mean")
+    return f"{name}@{registry.save(name, ckpt, test_win_rate=win)}"
 
 
 def _copy_run_files(src: Path, dest: Path) -> None:
@@ -53,8 +73,7 @@ class TuneReporter:
         write_checkpoint(self.pending / MODEL_DIR, ckpt)
         if ckpt.metadata["env_steps"] < self.steps:
             return str(self.pending)
-        win = ckpt.metadata.get("test_battle_won_mean")
-        return f"{self.name}@{self.registry.save(self.name, ckpt, test_win_rate=win)}"
+        return _register(self.registry, self.name, ckpt)
 
     def report(self, row: dict[str, Any], saved: str | None) -> None:
         if saved is None or self.pending is None:
@@ -68,6 +87,28 @@ class TuneReporter:
         if self.pending is not None:
             shutil.rmtree(self.pending, ignore_errors=True)
             self.pending = None
+
+
+class RunDirSink:
+    """The checkpoint sink of a trial in a committed run dir: each checkpoint replaces
+    ``resume/``; the one at the budget goes to the registry, and ``resume/`` goes unless
+    ``keep`` (a run evaluated later keeps it)."""
+
+    def __init__(self, run_dir: Path, registry: Registry, name: str, steps: int, keep: bool):
+        self.kept, self.registry, self.name = run_dir / RESUME, registry, name
+        self.steps, self.keep = steps, keep
+
+    def save(self, ckpt: Checkpoint) -> str:
+        """resume/'s path, or at the budget the registry reference (run.json keeps it)."""
+        final = ckpt.metadata["env_steps"] >= self.steps
+        if not final or self.keep:
+            write_checkpoint(self.kept, ckpt)
+        if not final:
+            return str(self.kept)
+        ref = _register(self.registry, self.name, ckpt)
+        if not self.keep:
+            shutil.rmtree(self.kept, ignore_errors=True)
+        return ref
 
 
 def _resume(run_dir: Path) -> Checkpoint | None:
@@ -84,9 +125,95 @@ def _resume(run_dir: Path) -> Checkpoint | None:
     return ckpt
 
 
-def train_trial(params: dict[str, Any], spec: SweepSpec) -> None:
-    """The trainable: ``params`` are the trial's values of the spec's varied keys."""
-    config = spec.config(params)
+def _kept(run_dir: Path) -> Checkpoint | None:
+    """A committed run dir's resume/ checkpoint, its rows trimmed to it (a killed trial may
+    have logged past it); None on a first start, which moves an older try's files aside."""
+    if not (run_dir / RESUME).is_dir():
+        rotate_run_files(run_dir)
+        return None
+    ckpt = read_checkpoint(run_dir / RESUME)
+    trim_run_files(run_dir, ckpt.metadata["env_steps"])
+    return ckpt
+
+
+@contextmanager
+def _stop_at(deadline: float | None, request_stop: Callable[[], None]) -> Iterator[None]:
+    """At ``deadline`` (a time.time()) the loop stops at its next step with a checkpoint, as
+    ``rode train`` does on SIGTERM."""
+    if deadline is None:
+        yield
+        return
+    timer = threading.Timer(max(0.0, deadline - time.time()), request_stop)
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
+
+
+def _train(
+    config: Config,
+    run_dir: Path,
+    name: str,
+    ckpt: Checkpoint | None,
+    sink: CheckpointSink,
+    on_row: RowHook,
+    deadline: float | None = None,
+) -> None:
+    """``rode train --local``'s loop, continued from ``ckpt`` if given."""
+    trainer = LocalTrainer(
+        config,
+        run_dir,
+        make_clusterer(None),  # fit roles in the trial's process: no service per trial
+        sink=sink,
+        quiet=True,
+        name=name,
+        on_row=on_row,
+    )
+    if ckpt is not None:
+        trainer.restore(ckpt)
+    with _stop_at(deadline, trainer.request_stop):
+        trainer.run()
+
+
+def _resumed(spec: SweepSpec, point: dict[str, Any], ckpt: Checkpoint | None) -> Config:
+    """The trial's config, on the checkpoint's config when it continues from one."""
+    return spec.config(point, ckpt.metadata["config"] if ckpt else None)
+
+
+def _in_run_dir(spec: SweepSpec, point: dict[str, Any], deadline: float | None) -> None:
+    """The trial in its committed run dir: left for later once the deadline is past, skipped
+    if another sweep holds the dir, done if at its budget, else continued from resume/."""
+    assert spec.run_dirs is not None
+    if deadline is not None and time.time() >= deadline:
+        return
+    run_dir = Path(spec.run_dirs) / spec.run_path(point)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with (run_dir / LOCK).open("a") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"skip {run_dir}: another sweep is training it", file=sys.stderr)
+            return
+        if run_dir_steps(run_dir) >= spec.config(point).steps:
+            tune.report(last_row(run_dir) or {})  # its result, for Tune's table
+            return
+        ckpt = _kept(run_dir)
+        config, name = _resumed(spec, point, ckpt), spec.trial_name(point)
+        registry = open_registry(spec.registry, spec.artifacts)
+        sink = RunDirSink(run_dir, registry, name, config.steps, spec.keep_resume)
+        report: RowHook = lambda row, _saved: tune.report(dict(row))  # noqa: E731
+        _train(config, run_dir, name, ckpt, sink.save, report, deadline)
+
+
+def train_trial(params: dict[str, Any], spec: SweepSpec, deadline: float | None = None) -> None:
+    """The trainable: ``params`` hold the trial's point and its values of the search keys;
+    ``deadline`` ends a trial in a committed run dir (Tune's own trials are interrupted)."""
+    point = {**params[POINT], **{k: v for k, v in params.items() if k != POINT}}
+    if spec.run_dirs is not None:
+        _in_run_dir(spec, point, deadline)
+        return
     # Tune runs each trial in its own working directory and copies that into the trial's
     # directory in storage (get_trial_dir() names another place for an actor's first trial).
     if os.environ.get("RAY_CHDIR_TO_TRIAL_DIR", "1") == "0":
@@ -94,18 +221,7 @@ def train_trial(params: dict[str, Any], spec: SweepSpec) -> None:
     run_dir = Path.cwd() / RUN_DIR
     run_dir.mkdir(parents=True, exist_ok=True)
     ckpt = _resume(run_dir)
-    name = spec.trial_name(params)
+    config, name = _resumed(spec, point, ckpt), spec.trial_name(point)
     registry = open_registry(spec.registry, spec.artifacts)
     reporter = TuneReporter(run_dir, registry, name, config.steps)
-    trainer = LocalTrainer(
-        config,
-        run_dir,
-        make_clusterer(None),  # fit roles in the trial's process: no service per trial
-        sink=reporter.save,
-        quiet=True,
-        name=name,
-        on_row=reporter.report,
-    )
-    if ckpt is not None:
-        trainer.restore(ckpt)
-    trainer.run()
+    _train(config, run_dir, name, ckpt, reporter.save, reporter.report)

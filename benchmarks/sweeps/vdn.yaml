@@ -1,0 +1,19 @@
+# vdn: VDN on the benchmark's maps and budget, beside the benchmark's RODE and QMIX runs.
+# benchmarks/README.md: run from the repo root with `rode sweep benchmarks/sweeps/vdn.yaml
+# --hours H --parallel 2`; each run lives in benchmarks/queue/<run>, kept in git, and the same
+# command continues the grid there (finished runs are not trained again). A run named in
+# several specs is one run: the grids share the benchmark's runs as their baselines.
+name: vdn
+steps: 1000000
+base:
+  checkpoint_interval: 50000  # often enough that a killed run loses little
+run_dirs: benchmarks/queue
+registry: file://runs/reproduce/registry
+cpus_per_trial: 1
+grid:
+  seed: [0, 1, 2]
+  map: [5m_vs_6m, 3s_vs_5z, corridor, 3s5z_vs_3s6z, 6h_vs_8z]
+trials:
+  - {algo: rode, run: "benchmark/benchmark-rode-{map}-s{seed}"}
+  - {algo: qmix, run: "benchmark/benchmark-qmix-{map}-s{seed}"}
+  - {algo: vdn, run: "vdn/vdn-vdn-{map}-s{seed}"}
