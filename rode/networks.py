@@ -12,7 +12,6 @@ Q-selector, and a skill decoder; its low level learns independently (rode/hsd.py
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from rode.config import Algo, AlgoConfig, Mixer
@@ -148,6 +147,11 @@ class RodeNetworks(nn.Module):
 
 
 def one_hot_last_actions(actions: torch.Tensor, n_actions: int) -> torch.Tensor:
-    """Actions [B, T, n] to the one-hot previous action of every step 0..T, [B, T+1, n, A]."""
-    one_hot = F.one_hot(actions, n_actions).float()
-    return torch.cat([torch.zeros_like(one_hot[:, :1]), one_hot], dim=1)
+    """Actions [B, T, n] to the one-hot previous action of every step 0..T, [B, T+1, n, A].
+
+    A scatter into zeros, not ``F.one_hot``, which reads the actions' range back to the host
+    to check it: a sync per update on a GPU."""
+    b, t, n = actions.shape
+    one_hot = torch.zeros(b, t + 1, n, n_actions, device=actions.device)
+    one_hot[:, 1:].scatter_(-1, actions.unsqueeze(-1), 1.0)
+    return one_hot

@@ -31,6 +31,11 @@ Group = tuple[torch.Tensor, int]  # episode indices into the batch, and the step
 # lengths, 2, 3 and 4 groups took 0.47, 0.45 and 0.43 of one group's time; with 4 a whole
 # update is 2.4x faster than with one (benchmarks/README.md).
 LENGTH_GROUPS = 4
+# What one more unrolled step costs beyond its rows, in rows (episodes x agents): a GRU step
+# forward and backward at hidden 64 on one CPU core took 200 us plus 5.5 us per row. So 32
+# episodes of 3m (96 rows, lengths 13-25) unroll in one group, not four of 8-36 rows each,
+# and the whole update takes 0.7 of the time; 3s5z-like lengths take two groups (0.94).
+STEP_OVERHEAD_ROWS = 36.0
 
 
 class SequenceEncoder(Protocol):
@@ -43,26 +48,28 @@ class SequenceEncoder(Protocol):
     def unroll(self, x: torch.Tensor) -> torch.Tensor: ...
 
 
-def length_groups(steps: torch.Tensor, max_groups: int) -> list[Group]:
+def length_groups(steps: torch.Tensor, max_groups: int, overhead: float = 0.0) -> list[Group]:
     """At most ``max_groups`` groups of episodes, each padded only to its own longest.
 
-    The cut of the length-sorted batch that leaves the fewest padded steps: a small dynamic
-    program over the distinct lengths.
+    The cut of the length-sorted batch that costs least: each group unrolls as far as its
+    longest, and each of its steps costs its episodes plus ``overhead`` (a step's fixed cost,
+    in episodes); with none, the cut with the fewest padded steps. A small dynamic program over
+    the distinct lengths of ``steps`` (on the CPU: it reads them all).
     """
     values, counts = torch.unique(steps, return_counts=True)  # sorted
     u, before = values.tolist(), [0, *np.cumsum(counts.tolist()).tolist()]
     m, k = len(u), min(max_groups, len(u))
-    # cost[g][j]: fewest padded steps for the j shortest lengths in g groups; cut: the last start
+    # cost[g][j]: the least cost for the j shortest lengths in g groups; cut: the last start
     cost = [[0.0] + [float("inf")] * m] + [[float("inf")] * (m + 1) for _ in range(k)]
     cut = [[0] * (m + 1) for _ in range(k + 1)]
     for g in range(1, k + 1):
         for j in range(g, m + 1):
             for i in range(g - 1, j):
-                total = cost[g - 1][i] + (before[j] - before[i]) * u[j - 1]
+                total = cost[g - 1][i] + (before[j] - before[i] + overhead) * u[j - 1]
                 if total < cost[g][j]:
                     cost[g][j], cut[g][j] = total, i
     groups, j = [], m
-    for g in range(k, 0, -1):
+    for g in range(min(range(1, k + 1), key=lambda g: cost[g][m]), 0, -1):
         i = cut[g][j]
         members = (steps > (u[i - 1] if i else 0)) & (steps <= u[j - 1])
         groups.append((members.nonzero().squeeze(1), u[j - 1]))
@@ -73,8 +80,8 @@ def length_groups(steps: torch.Tensor, max_groups: int) -> list[Group]:
 def unroll(encoder: SequenceEncoder, x: torch.Tensor) -> torch.Tensor:
     """Encoder outputs for inputs [B, T, n, in] as [B, T, n, H], agents folded into the batch."""
     b, t, n, _ = x.shape
-    out = encoder.unroll(x.transpose(1, 2).reshape(b * n, t, -1))
-    return out.view(b, n, t, -1).transpose(1, 2)
+    out = encoder.unroll(x.transpose(0, 1).reshape(t, b * n, -1))
+    return out.view(t, b, n, -1).transpose(0, 1)
 
 
 class Packing(NamedTuple):
@@ -87,9 +94,11 @@ class Packing(NamedTuple):
     the rows at t + 1 are ``now + 1``.
     """
 
-    groups: list[Group]  # the unroll's length groups
+    # The unroll's length groups: the flat (episode, s) index into [B * (T+1)] of each step a
+    # group unrolls [steps * k], time-major as the GRU reads them, and its steps.
+    groups: list[tuple[torch.Tensor, int]]
     keep: torch.Tensor  # [B, T+1] the (episode, s) that have a row
-    order: torch.Tensor  # [R] puts the groups' rows in episode order
+    order: torch.Tensor  # [R] each row's place among the groups' unrolled steps
     offsets: torch.Tensor  # [B] each episode's first row
     last: torch.Tensor  # [B] each episode's last step
     now: torch.Tensor  # [N] the rows at t of the transitions that exist
@@ -105,24 +114,43 @@ class Packing(NamedTuple):
         return h.index_select(0, index.flatten()).unflatten(0, index.shape)
 
 
-def pack(steps: torch.Tensor, t: int, max_groups: int) -> Packing:
-    """The packing of episodes with ``steps`` obs steps each, padded to ``t`` in the batch."""
-    groups = length_groups(steps, max_groups)
-    keep = torch.arange(t, device=steps.device) < steps[:, None]
+def pack(steps: torch.Tensor, t: int, max_groups: int, overhead: float = 0.0) -> Packing:
+    """The packing of episodes with ``steps`` obs steps each, padded to ``t`` in the batch
+    (``overhead``: see ``length_groups``).
+
+    Worked out on the CPU from one copy of ``steps``, and sent to their device as index
+    tensors: the update reads no other value back from a GPU to pack or unroll.
+    """
+    device, steps = steps.device, steps.cpu()
+    s = torch.arange(t)
+    keep = s < steps[:, None]
+    groups = [
+        ((idx * t + s[:n, None]).flatten(), n)
+        for idx, n in length_groups(steps, max_groups, overhead)
+    ]
+    unrolled = torch.cat([flat for flat, _ in groups])  # the (episode, s) of each unrolled step
+    kept = keep.flatten()[unrolled]
+    order = kept.nonzero().squeeze(1)[unrolled[kept].argsort()]
     offsets = steps.cumsum(0) - steps
-    row = offsets[:, None] + torch.arange(t, device=steps.device)  # the row each step would get
-    order = torch.cat([row[idx, :s][keep[idx, :s]] for idx, s in groups]).argsort()
-    return Packing(groups, keep, order, offsets, steps - 1, row[:, :-1][keep[:, 1:]])
+    now = (offsets[:, None] + s)[:, :-1][keep[:, 1:]]
+    index = [i.to(device, non_blocking=True) for i in (keep, order, offsets, steps - 1, now)]
+    return Packing([(flat.to(device, non_blocking=True), n) for flat, n in groups], *index)
 
 
 def unroll_packed(encoder: SequenceEncoder, x: torch.Tensor, p: Packing) -> torch.Tensor:
     """Encoder outputs for inputs [B, T, n, in] as rows [R, n, H].
 
-    Each length group is unrolled only as far as its longest episode; the rows kept are exactly
-    what one unroll of the whole batch gives.
+    Each length group is unrolled only as far as its longest episode, in one ``nn.GRU`` call
+    (cuDNN's on a GPU) over a time-major copy of its steps; the rows kept are exactly what one
+    unroll of the whole batch gives.
     """
-    parts = [unroll(encoder, x[idx, :s])[p.keep[idx, :s]] for idx, s in p.groups]
-    return torch.cat(parts).index_select(0, p.order)
+    b, t, n, d = x.shape
+    flat = x.reshape(b * t, n, d)  # a row per (episode, s)
+    parts = []
+    for index, steps in p.groups:
+        h = encoder.unroll(flat.index_select(0, index).view(steps, -1, d))  # [steps, k * n, H]
+        parts.append(h.view(-1, n, h.shape[-1]))
+    return (torch.cat(parts) if len(parts) > 1 else parts[0]).index_select(0, p.order)
 
 
 def gather_time(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -159,12 +187,15 @@ class Unroll(ABC):
 
 @dataclass(frozen=True)
 class PackedUnroll(Unroll):
-    """Rows only for the steps that exist, unrolled in up to ``max_groups`` length groups."""
+    """Rows only for the steps that exist, unrolled in up to ``max_groups`` length groups: as
+    many as pay for their steps' fixed cost (``step_overhead``)."""
 
     max_groups: int = LENGTH_GROUPS
+    step_overhead: float = STEP_OVERHEAD_ROWS  # in rows: episodes x agents
 
     def packing(self, b: Batch) -> Packing:
-        return pack(b.lengths + 1, b.obs.shape[1], self.max_groups)  # obs steps: length + 1
+        overhead = self.step_overhead / b.obs.shape[2]  # in episodes
+        return pack(b.lengths + 1, b.obs.shape[1], self.max_groups, overhead)  # obs: length + 1
 
 
 class PaddedUnroll(Unroll):

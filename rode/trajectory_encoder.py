@@ -2,7 +2,10 @@
 
 Acting steps one timestep at a time with the GRUCell equations; learning unrolls the whole
 sequence with ``nn.GRU``. Both read the same parameters, so what the learner trains is exactly
-what the actors run.
+what the actors run. Sequences are time-major, nn.GRU's own layout: a contiguous [T, N, H]
+input lets it project every step's input in one matmul, where a batch-first one (a transposed
+view inside nn.GRU) took a batched matmul over T copies of the weights, and as many in the
+backward pass (a tenth of a T150 update).
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ class TrajectoryEncoder(nn.Module):
         super().__init__()
         self.hidden_dim = hidden_dim
         self.fc = nn.Linear(input_dim, hidden_dim)
-        self.gru = nn.GRU(hidden_dim, hidden_dim, batch_first=True)
+        self.gru = nn.GRU(hidden_dim, hidden_dim)
 
     def step(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
         """One timestep for [N, input_dim] inputs and [N, hidden] state."""
@@ -25,7 +28,7 @@ class TrajectoryEncoder(nn.Module):
         return torch.gru_cell(F.relu(self.fc(x)), h, w_ih, w_hh, b_ih, b_hh)
 
     def unroll(self, x: torch.Tensor) -> torch.Tensor:
-        """The whole sequence [N, T, input_dim] from a zero state, to [N, T, hidden]."""
+        """The whole sequence [T, N, input_dim] from a zero state, to [T, N, hidden]."""
         out, _ = self.gru(F.relu(self.fc(x)))
         return out
 

@@ -20,6 +20,17 @@ def test_bench_learner_reports_the_three_variants_on_one_loss(
     assert result["T"] == 20 and result["filled"] == pytest.approx(25 / 40)
     assert result["loss_abs_diff"] < 1e-5
     assert min(result["fused_ms"], result["padded_ms"], result["loop_ms"]) > 0
+    assert result["device"] == "cpu" and result["aten_calls_per_update"] > 0
+
+
+def test_bench_learner_on_cuda_without_a_gpu_is_a_usage_error(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert main([*SMALL, "--T", "20", "--device", "cuda"]) == 2
+    assert "--device cuda" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("lengths", ["0,5", "21", "5,x"])

@@ -30,13 +30,13 @@ from rode.trajectory_encoder import FeedForwardEncoder, TrajectoryEncoder
 def test_encoder_unroll_equals_step_loop() -> None:
     torch.manual_seed(0)
     enc = TrajectoryEncoder(7, 16)
-    x = torch.randn(5, 12, 7)
+    x = torch.randn(12, 5, 7)  # time-major, as nn.GRU reads it
     h = torch.zeros(5, 16)
     steps = []
-    for t in range(x.shape[1]):
-        h = enc.step(x[:, t], h)
+    for t in range(x.shape[0]):
+        h = enc.step(x[t], h)
         steps.append(h)
-    diff = (enc.unroll(x) - torch.stack(steps, 1)).abs().max().item()
+    diff = (enc.unroll(x) - torch.stack(steps)).abs().max().item()
     assert diff < 1e-5
 
 
@@ -107,12 +107,17 @@ def _padded_steps(groups: list[tuple[torch.Tensor, int]]) -> int:
     return sum(len(idx) * steps for idx, steps in groups)
 
 
+def _cost(groups: list[tuple[torch.Tensor, int]], overhead: float) -> float:
+    return sum((len(idx) + overhead) * steps for idx, steps in groups)
+
+
 @pytest.mark.parametrize("max_groups", [1, 2, 4])
-def test_length_groups_cover_the_batch_with_the_fewest_padded_steps(max_groups: int) -> None:
+@pytest.mark.parametrize("overhead", [0.0, 3.0, 12.0])
+def test_length_groups_cover_the_batch_at_the_least_cost(max_groups: int, overhead: float) -> None:
     rng = np.random.default_rng(max_groups)
     for _ in range(20):
         steps = torch.as_tensor(rng.choice([5, 9, 30, 31, 401], size=12))
-        groups = length_groups(steps, max_groups)
+        groups = length_groups(steps, max_groups, overhead)
         members = torch.cat([idx for idx, _ in groups]).sort().values
         assert members.tolist() == list(range(12))
         assert len(groups) <= max_groups
@@ -122,13 +127,24 @@ def test_length_groups_cover_the_batch_with_the_fewest_padded_steps(max_groups: 
         u = sorted(set(steps.tolist()))
         best = min(
             sum(
-                int((steps <= hi).sum() - (steps <= lo).sum()) * hi
+                (int((steps <= hi).sum() - (steps <= lo).sum()) + overhead) * hi
                 for lo, hi in pairwise((0, *cut))
             )
             for k in range(1, max_groups + 1)
             for cut in ((*c, u[-1]) for c in itertools.combinations(u[:-1], k - 1))
         )
-        assert _padded_steps(groups) == best
+        assert _cost(groups, overhead) == best
+
+
+def test_a_step_overhead_keeps_similar_lengths_in_one_group() -> None:
+    """3m-like lengths unroll in one group of 25 steps, not four; one long episode among short
+    ones still gets its own (corridor)."""
+    short = torch.tensor([13, 15, 17, 19, 19, 21, 23, 25] * 4)
+    assert [s for _, s in length_groups(short, 4, overhead=12.0)] == [25]
+    assert len(length_groups(short, 4)) == 4
+    mixed = torch.tensor([28, 30, 32, 34, 35, 39, 46, 401] * 4)
+    assert max(s for _, s in length_groups(mixed, 4, overhead=6.0)) == 401
+    assert len(length_groups(mixed, 4, overhead=6.0)) > 1
 
 
 def test_packed_unroll_equals_one_unroll_where_episodes_have_steps() -> None:
@@ -139,6 +155,7 @@ def test_packed_unroll_equals_one_unroll_where_episodes_have_steps() -> None:
     whole = unroll(enc, x)
     p = pack(steps, 12, 2)
     assert sorted(longest for _, longest in p.groups) == [5, 12]
+    assert [len(flat) for flat, longest in sorted(p.groups, key=lambda g: g[1])] == [15, 24]
     packed = unroll_packed(enc, x, p)
     assert packed.shape == (int(steps.sum()), 2, 8)
     for e, n in enumerate(steps.tolist()):  # episode e's steps are rows offsets[e] + s

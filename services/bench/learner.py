@@ -8,6 +8,11 @@ role is picked. The padded variant is ours over the batch padded to its longest 
 the padding saves; the loop variant pads the same way. All three are ``Learner``s that differ
 only in the ``unroll`` they are given, so they compute the same loss on the same batch (checked
 in the output) and the timing ratios are like-for-like figures.
+
+On a small map an update is overhead more than arithmetic, so the output also counts the
+operator (aten) calls of one fused update, forward, backward and optimiser step together.
+``device`` cuda times the learner on a GPU (the batch is copied there once per update, as the
+distributed learner does), synchronising before each clock read.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
 from rode.config import Config
@@ -89,17 +95,39 @@ def _phase_two(learner: Learner, spec: EnvSpec, config: Config) -> None:
     learner.apply_role_fit(spaces, env_steps=config.clustering_start_steps)
 
 
-def _time(fn: Callable[[], Any], repeats: int) -> float:
+class OpCounter(TorchDispatchMode):
+    """Counts the aten operator calls made while active (autograd's backward ones included)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.calls = 0
+
+    def __torch_dispatch__(
+        self, func: Any, types: Any, args: tuple[Any, ...] = (), kwargs: Any = None
+    ) -> Any:
+        self.calls += 1
+        return func(*args, **(kwargs or {}))
+
+
+def _time(fn: Callable[[], Any], repeats: int, device: torch.device) -> float:
+    """Milliseconds per call of ``fn`` after one warm-up call, the device's queue drained."""
+
+    def sync() -> None:
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+
     fn()
+    sync()
     start = time.perf_counter()
     for _ in range(repeats):
         fn()
+    sync()
     return (time.perf_counter() - start) / repeats * 1000
 
 
-def peak_gflops(threads: int, size: int = 1024, repeats: int = 10) -> float:
-    a, b = torch.rand(size, size), torch.rand(size, size)
-    ms = _time(lambda: a @ b, repeats)
+def peak_gflops(device: torch.device, size: int = 1024, repeats: int = 10) -> float:
+    a, b = torch.rand(size, size, device=device), torch.rand(size, size, device=device)
+    ms = _time(lambda: a @ b, repeats, device)
     return 2 * size**3 / (ms / 1000) / 1e9
 
 
@@ -110,11 +138,12 @@ def bench_learner(
     t: int,
     repeats: int,
     lengths: list[int] | None = None,
+    device: str = "cpu",
 ) -> dict[str, Any]:
     torch.manual_seed(0)
-    fused = Learner(spec, config)
-    padded = Learner(spec, config, unroll=PaddedUnroll())
-    loop = Learner(spec, config, unroll=LoopUnroll())
+    fused = Learner(spec, config, device=device)
+    padded = Learner(spec, config, device=device, unroll=PaddedUnroll())
+    loop = Learner(spec, config, device=device, unroll=LoopUnroll())
     for learner in (padded, loop):
         learner.networks.load_state_dict(fused.networks.state_dict())
         learner.target.load_state_dict(fused.target.state_dict())
@@ -122,13 +151,14 @@ def bench_learner(
         _phase_two(learner, spec, config)
     b = synthetic_batch(spec, config, batch, t, seed=0, lengths=lengths)
     x_loss = _loss_difference([fused, padded, loop], b)
-    with FlopCounterMode(display=False) as counter:
+    with FlopCounterMode(display=False) as counter, OpCounter() as ops:
         fused.update(b)
     gflop = counter.get_total_flops() / 1e9
-    fused_ms = _time(lambda: fused.update(b), repeats)
-    padded_ms = _time(lambda: padded.update(b), repeats)
-    loop_ms = _time(lambda: loop.update(b), max(1, repeats // 2))
-    peak = peak_gflops(torch.get_num_threads())
+    on = fused.device
+    fused_ms = _time(lambda: fused.update(b), repeats, on)
+    padded_ms = _time(lambda: padded.update(b), repeats, on)
+    loop_ms = _time(lambda: loop.update(b), max(1, repeats // 2), on)
+    peak = peak_gflops(on)
     achieved = gflop / (fused_ms / 1000)
     return {
         "agents": spec.n_agents,
@@ -140,15 +170,18 @@ def bench_learner(
         "filled": round(float(b.filled.mean()), 4),
         "roles": config.max_roles,
         "threads": torch.get_num_threads(),
+        "device": str(on),
         "fused_ms": round(fused_ms, 2),
         "padded_ms": round(padded_ms, 2),
         "loop_ms": round(loop_ms, 2),
+        "updates_per_s": round(1000 / fused_ms, 2),
         "speedup": round(loop_ms / fused_ms, 3),
         "skip_padding_speedup": round(padded_ms / fused_ms, 3),
         "gflop_per_update": round(gflop, 3),
         "gflops_per_s": round(achieved, 2),
         "peak_gflops_per_s": round(peak, 2),
         "efficiency": round(achieved / peak, 4),
+        "aten_calls_per_update": ops.calls,
         "loss_abs_diff": x_loss,
     }
 

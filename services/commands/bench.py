@@ -34,6 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     learner.add_argument("--batch", type=int, default=32)
     learner.add_argument("--roles", type=int, default=5)
     learner.add_argument("--threads", type=int, default=0, help="torch threads (0: all cores)")
+    learner.add_argument(
+        "--device", choices=("cpu", "cuda"), default="cpu", help="where the learner runs"
+    )
     learner.add_argument("--repeats", type=int, default=6)
     learner.add_argument(
         "--lengths",
@@ -79,6 +82,8 @@ def run_learner(args: argparse.Namespace) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise UsageError("--device cuda: torch sees no CUDA GPU here (a CPU-only build or no GPU)")
     try:
         if args.map:
             env = make_env(args.map, 1, 0)
@@ -96,7 +101,8 @@ def run_learner(args: argparse.Namespace) -> int:
     if min(args.batch, t, args.repeats) <= 0:
         raise UsageError("--batch, --T and --repeats must be positive")
     lengths = _lengths(args.lengths, t)
-    print(json.dumps(bench_learner(spec, config, args.batch, t, args.repeats, lengths)))
+    result = bench_learner(spec, config, args.batch, t, args.repeats, lengths, args.device)
+    print(json.dumps(result))
     return 0
 
 
