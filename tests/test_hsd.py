@@ -140,8 +140,10 @@ def test_hsd_learns_the_toy_task_above_random(tmp_path: Path) -> None:
 
 
 def test_hsd_learns_3m_above_random(tmp_path: Path) -> None:
-    sets = {"epsilon_anneal_steps": 1_500, "target_update_interval": 50, "eval_episodes": 16}
-    trainer = _train("3m", tmp_path, steps=2_000, eval_interval=2_000, **sets)
+    """3,000 steps and 32 test episodes: at 2,000 and 16 the greedy return of one seed swung
+    from 7.9 to 3.1 with a float-rounding change to the unroll (the same update to 6 digits)."""
+    sets = {"epsilon_anneal_steps": 2_000, "target_update_interval": 50, "eval_episodes": 32}
+    trainer = _train("3m", tmp_path, steps=3_000, eval_interval=3_000, **sets)
     learned = trainer.progress.last_test["test_return_mean"]
     rand = _random_return(trainer, 32)
     print(f"hsd 3m: greedy test return {learned:.3f}, random {rand:.3f}")
