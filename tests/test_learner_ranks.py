@@ -88,6 +88,18 @@ def test_two_ranks_compute_the_one_learner_update(ray_session: None) -> None:
             assert b[key] == pytest.approx(a[key], rel=1e-4, abs=1e-5), key
 
 
+def test_the_ranks_benchmark_times_the_same_update(ray_session: None) -> None:
+    from services.bench.ranks import bench_ranks
+
+    config = build_config(MAP, map_preset(MAP), sets={"batch_size": 4})
+    result = bench_ranks(env_spec(MAP), config, 4, 10, 1, [1, 2], lengths=[10, 3])
+    one, two = result["ranks"]
+    assert (one["ranks"], two["ranks"]) == (1, 2)
+    assert one["loss_abs_diff"] == 0.0 and two["loss_abs_diff"] < 1e-4
+    assert one["all_reduce_ms"] < two["all_reduce_ms"]  # one rank: a return, no collective
+    assert two["ms_per_update"] > 0 and one["speedup_vs_1"] == 1.0
+
+
 def test_ranks_refuse_what_they_cannot_split() -> None:
     with pytest.raises(ConfigError, match="roma trains on one learner"):
         apply(build_config(MAP, map_preset(MAP)), {"algo": "roma", "learner_ranks": 2}).validate()

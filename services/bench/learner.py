@@ -86,7 +86,7 @@ def synthetic_batch(
     )
 
 
-def _phase_two(learner: Learner, spec: EnvSpec, config: Config) -> None:
+def phase_two(learner: Learner, spec: EnvSpec, config: Config) -> None:
     """Role spaces fitted (encoder frozen): the update that runs for most of training."""
     rng = np.random.default_rng(0)
     labels = rng.integers(0, config.max_roles, spec.n_actions)
@@ -148,7 +148,7 @@ def bench_learner(
         learner.networks.load_state_dict(fused.networks.state_dict())
         learner.target.load_state_dict(fused.target.state_dict())
     for learner in (fused, padded, loop):
-        _phase_two(learner, spec, config)
+        phase_two(learner, spec, config)
     b = synthetic_batch(spec, config, batch, t, seed=0, lengths=lengths)
     x_loss = _loss_difference([fused, padded, loop], b)
     with FlopCounterMode(display=False) as counter, OpCounter() as ops:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from rode.config import Algo, ConfigError, build_config, map_preset, parse_sets
+from rode.config import Algo, ConfigError, apply, build_config, map_preset, parse_sets
 from rode.envs.base import EnvSpec
 from rode.envs.registry import UnknownEnvError, make_env
 from services.errors import UsageError
@@ -38,6 +38,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--device", choices=("cpu", "cuda"), default="cpu", help="where the learner runs"
     )
     learner.add_argument("--repeats", type=int, default=6)
+    learner.add_argument(
+        "--ranks",
+        help="data-parallel learner ranks to time, e.g. 1,2 (on a local Ray; ms per update each)",
+    )
     learner.add_argument(
         "--lengths",
         help="episode lengths cycled over the batch, e.g. 35,35,35,35,400 (default: all T)",
@@ -75,6 +79,16 @@ def _lengths(text: str | None, t: int) -> list[int] | None:
     return lengths
 
 
+def _ranks(text: str, batch: int) -> list[int]:
+    try:
+        ranks = [int(n) for n in text.split(",")]
+    except ValueError:
+        raise UsageError(f"--ranks must be comma-separated integers, got {text!r}") from None
+    if not all(0 < n <= batch for n in ranks):
+        raise UsageError(f"--ranks must be between 1 and the batch ({batch}), got {text}")
+    return ranks
+
+
 def run_learner(args: argparse.Namespace) -> int:
     import torch
 
@@ -101,7 +115,17 @@ def run_learner(args: argparse.Namespace) -> int:
     if min(args.batch, t, args.repeats) <= 0:
         raise UsageError("--batch, --T and --repeats must be positive")
     lengths = _lengths(args.lengths, t)
-    result = bench_learner(spec, config, args.batch, t, args.repeats, lengths, args.device)
+    if args.ranks is not None:
+        from services.bench.ranks import bench_ranks
+
+        if args.device != "cpu":
+            raise UsageError("--ranks times ranks on the CPU; --device cuda times one learner")
+
+        ranks = _ranks(args.ranks, args.batch)
+        config = apply(config, {"learner_threads": torch.get_num_threads()}).validate()
+        result = bench_ranks(spec, config, args.batch, t, args.repeats, ranks, lengths)
+    else:
+        result = bench_learner(spec, config, args.batch, t, args.repeats, lengths, args.device)
     print(json.dumps(result))
     return 0
 
