@@ -46,10 +46,11 @@ def _time_ranks(
     n: int, spec: EnvSpec, config: Config, initial: Checkpoint, b: Batch, repeats: int
 ) -> tuple[dict[str, float], float, float]:
     """(the first update's figures, ms per update, ms of it in the all-reduce) with n ranks."""
-    import ray
-
     from services.distributed.driver import connect_ray
     from services.distributed.learner_ranks import LearnerRank, RankGroup
+
+    # isort: split
+    import ray  # after services.distributed, which sets RAY_AUTH_MODE for ray's import
 
     learner = Learner(spec, config)
     learner.restore(initial)
