@@ -17,8 +17,12 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# 60K steps end before the released code's epsilon, reset to 1 at the role fit (50K), is
+# annealed again (0.05 at 120K), which leaves the demo's last test at 0; without the reset
+# its test win is 0.84 at 60K (README, "Set-up").
 run: $(STAMP)
-	$(BIN)/rode train --map 3m --steps 60000 --run-dir runs/make-run --name make-run $(ARGS)
+	$(BIN)/rode train --map 3m --steps 60000 --run-dir runs/make-run --name make-run \
+		--set epsilon_reset_at_fit=false $(ARGS)
 
 test: $(STAMP)
 	$(BIN)/pytest -q $(ARGS)
