@@ -1,9 +1,11 @@
-"""Short training runs for the baselines' learning tests: train, then compare with random play."""
+"""Short training runs: the baselines' learning tests (train, then compare with random play) and
+the sweeps' tiny trials."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -13,6 +15,18 @@ from rode.config import build_config, map_preset
 from rode.envs.registry import make_env
 from rode.evaluation import EVAL_SEED_OFFSET
 from rode.local_trainer import LocalTrainer
+
+# Trials of a few seconds: QMIX on the toy task, small batches, a row and a checkpoint often.
+TINY: dict[str, Any] = {
+    "map": "toy/rendezvous",
+    "algo": "qmix",
+    "num_envs": 4,
+    "batch_size": 8,
+    "samples_per_insert": 4,
+    "eval_episodes": 2,
+    "log_interval": 200,
+    "checkpoint_interval": 200,
+}
 
 
 def train_short(name: str, tmp_path: Path, **sets: object) -> LocalTrainer:

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from short_runs import TINY
 
 from rode.checkpoint import read_metadata
 from services.registry import open_registry
@@ -88,17 +89,6 @@ def test_grids_share_the_benchmark_runs_as_their_baseline() -> None:
     assert transfer.sets[-1] == "last_action_input=false"
 
 
-# Runs of a few seconds: QMIX on the toy task, small batches, a row and a checkpoint often.
-TINY = {
-    "map": "toy/rendezvous",
-    "algo": "qmix",
-    "num_envs": 4,
-    "batch_size": 8,
-    "samples_per_insert": 4,
-    "eval_episodes": 2,
-    "log_interval": 200,
-    "checkpoint_interval": 200,
-}
 DONE, NEW, LOCKED = "toy/toy-done-s0", "toy/toy-new-s2", "toy/toy-locked-s3"
 PART = "toy/toy-part-s1"
 BUDGET = 400  # of the finished and the new run

@@ -18,6 +18,7 @@ from typing import Any
 
 import pytest
 import yaml
+from short_runs import TINY
 
 from services.cli import main
 from services.registry import open_registry
@@ -26,17 +27,6 @@ from services.sweep.spec import trial_points
 from services.sweep.storage import RUN_DIR
 
 RODE = [sys.executable, "-m", "services.cli"]
-# Trials of a few seconds: QMIX on the toy task, small batches, a row and a checkpoint often.
-TINY = {
-    "map": "toy/rendezvous",
-    "algo": "qmix",
-    "num_envs": 4,
-    "batch_size": 8,
-    "samples_per_insert": 4,
-    "eval_episodes": 2,
-    "log_interval": 200,
-    "checkpoint_interval": 200,
-}
 GRID = {"seed": [0, 1], "td_lambda": [0.0, 0.5]}
 BUDGET = 1200
 STEPS = list(range(200, BUDGET + 1, 200))  # the rows of a trial

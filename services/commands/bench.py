@@ -67,26 +67,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     actor.set_defaults(func=run_actor)
 
 
-def _lengths(text: str | None, t: int) -> list[int] | None:
-    if text is None:
-        return None
+def _int_list(text: str, flag: str, high: int, bound: str) -> list[int]:
+    """A comma-separated list of integers from 1 to ``high``; UsageError naming ``flag``."""
     try:
-        lengths = [int(n) for n in text.split(",")]
+        values = [int(n) for n in text.split(",")]
     except ValueError:
-        raise UsageError(f"--lengths must be comma-separated integers, got {text!r}") from None
-    if not all(0 < n <= t for n in lengths):
-        raise UsageError(f"--lengths must be between 1 and T={t}, got {text}")
-    return lengths
-
-
-def _ranks(text: str, batch: int) -> list[int]:
-    try:
-        ranks = [int(n) for n in text.split(",")]
-    except ValueError:
-        raise UsageError(f"--ranks must be comma-separated integers, got {text!r}") from None
-    if not all(0 < n <= batch for n in ranks):
-        raise UsageError(f"--ranks must be between 1 and the batch ({batch}), got {text}")
-    return ranks
+        raise UsageError(f"{flag} must be comma-separated integers, got {text!r}") from None
+    if not all(0 < n <= high for n in values):
+        raise UsageError(f"{flag} must be between 1 and {bound}, got {text}")
+    return values
 
 
 def run_learner(args: argparse.Namespace) -> int:
@@ -114,14 +103,14 @@ def run_learner(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     if min(args.batch, t, args.repeats) <= 0:
         raise UsageError("--batch, --T and --repeats must be positive")
-    lengths = _lengths(args.lengths, t)
+    lengths = None if args.lengths is None else _int_list(args.lengths, "--lengths", t, f"T={t}")
     if args.ranks is not None:
         from services.bench.ranks import bench_ranks
 
         if args.device != "cpu":
             raise UsageError("--ranks times ranks on the CPU; --device cuda times one learner")
 
-        ranks = _ranks(args.ranks, args.batch)
+        ranks = _int_list(args.ranks, "--ranks", args.batch, f"the batch ({args.batch})")
         config = apply(config, {"learner_threads": torch.get_num_threads()}).validate()
         result = bench_ranks(spec, config, args.batch, t, args.repeats, ranks, lengths)
     else:
