@@ -50,5 +50,13 @@ def random_return(trainer: LocalTrainer, episodes: int) -> float:
     return float(np.mean([e.episode_return for e in run_episodes(actor, episodes, 1.0)]))
 
 
+def greedy_and_random(trainer: LocalTrainer, label: str) -> tuple[float, float]:
+    """The trainer's last greedy test return and that of random play (32 episodes), printed."""
+    learned = float(trainer.progress.last_test["test_return_mean"])
+    rand = random_return(trainer, 32)
+    print(f"{label}: greedy test return {learned:.3f}, random {rand:.3f}")
+    return learned, rand
+
+
 def metrics(run_dir: Path) -> list[dict[str, float]]:
     return [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]

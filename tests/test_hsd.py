@@ -9,9 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from short_runs import greedy_and_random, train_short
 from short_runs import metrics as _metrics
-from short_runs import random_return as _random_return
-from short_runs import train_short
 
 from rode.actor import Actor, run_episodes
 from rode.checkpoint import read_checkpoint, write_checkpoint
@@ -130,9 +129,7 @@ def test_hsd_learns_the_toy_task_above_random(tmp_path: Path) -> None:
     """The intrinsic reward is switched on half-way, so both phases of the schedule run."""
     sets = {"epsilon_anneal_steps": 1_500, "eval_episodes": 32, "hsd_intrinsic_start": 1_500}
     trainer = _train("toy/rendezvous", tmp_path, steps=3_000, **sets)
-    learned = trainer.progress.last_test["test_return_mean"]
-    rand = _random_return(trainer, 32)
-    print(f"hsd toy: greedy test return {learned:.3f}, random {rand:.3f}")
+    learned, rand = greedy_and_random(trainer, "hsd toy")
     last = _metrics(tmp_path)[-1]
     assert np.isfinite(last["hsd_decoder_loss"]) and np.isfinite(last["role_td_loss"])
     assert last["hsd_alpha"] < 1.0 and last["hsd_intrinsic_mean"] > 0
@@ -144,9 +141,7 @@ def test_hsd_learns_3m_above_random(tmp_path: Path) -> None:
     from 7.9 to 3.1 with a float-rounding change to the unroll (the same update to 6 digits)."""
     sets = {"epsilon_anneal_steps": 2_000, "target_update_interval": 50, "eval_episodes": 32}
     trainer = _train("3m", tmp_path, steps=3_000, eval_interval=3_000, **sets)
-    learned = trainer.progress.last_test["test_return_mean"]
-    rand = _random_return(trainer, 32)
-    print(f"hsd 3m: greedy test return {learned:.3f}, random {rand:.3f}")
+    learned, rand = greedy_and_random(trainer, "hsd 3m")
     assert learned >= 2.0 * rand, (learned, rand)
 
 

@@ -13,8 +13,7 @@ from typing import cast
 import numpy as np
 import pytest
 import torch
-from short_runs import random_return as _random_return
-from short_runs import train_short
+from short_runs import greedy_and_random, train_short
 from torch import nn
 
 from rode.actor import Actor, run_episodes
@@ -205,9 +204,7 @@ _train = train_short
 
 def test_qplex_learns_the_toy_task_above_random(tmp_path: Path) -> None:
     trainer = _train("toy/rendezvous", tmp_path, algo="qplex", steps=4_000, eval_episodes=32)
-    learned = trainer.progress.last_test["test_return_mean"]
-    rand = _random_return(trainer, 32)
-    print(f"qplex toy: greedy test return {learned:.3f}, random {rand:.3f}")
+    learned, rand = greedy_and_random(trainer, "qplex toy")
     assert learned >= 1.5 * rand, (learned, rand)
 
 
@@ -225,9 +222,7 @@ def test_rode_with_qplex_mixers_trains_through_a_role_fit(tmp_path: Path) -> Non
 def test_qplex_learns_3m_above_random(tmp_path: Path) -> None:
     sets = {"epsilon_anneal_steps": 2_000, "target_update_interval": 50, "eval_episodes": 16}
     trainer = _train("3m", tmp_path, algo="qplex", steps=3_000, eval_interval=3_000, **sets)
-    learned = trainer.progress.last_test["test_return_mean"]
-    rand = _random_return(trainer, 32)
-    print(f"qplex 3m: greedy test return {learned:.3f}, random {rand:.3f}")
+    learned, rand = greedy_and_random(trainer, "qplex 3m")
     assert learned >= 2.0 * rand, (learned, rand)
 
 

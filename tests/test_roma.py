@@ -10,9 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from short_runs import greedy_and_random, train_short
 from short_runs import metrics as _metrics
-from short_runs import random_return as _random_return
-from short_runs import train_short
 
 from rode.actor import Actor, TeamPolicy, run_episodes
 from rode.checkpoint import read_checkpoint, write_checkpoint
@@ -192,9 +191,7 @@ def _train(name: str, tmp_path: Path, **sets: object) -> LocalTrainer:
 def test_roma_learns_the_toy_task_above_random(tmp_path: Path) -> None:
     sets = {"epsilon_anneal_steps": 1_500, "eval_episodes": 32}  # the preset's 4,000: too slow
     trainer = _train("toy/rendezvous", tmp_path, steps=3_000, **sets)
-    learned = trainer.progress.last_test["test_return_mean"]
-    rand = _random_return(trainer, 32)
-    print(f"roma toy: greedy test return {learned:.3f}, random {rand:.3f}")
+    learned, rand = greedy_and_random(trainer, "roma toy")
     last = _metrics(tmp_path)[-1]
     assert np.isfinite(last["roma_ce_loss"]) and np.isfinite(last["roma_dis_loss"])
     assert last["roma_dis_loss"] != 0  # on from the start, as in the official config
@@ -204,9 +201,7 @@ def test_roma_learns_the_toy_task_above_random(tmp_path: Path) -> None:
 def test_roma_learns_3m_above_random(tmp_path: Path) -> None:
     sets = {"epsilon_anneal_steps": 1_500, "target_update_interval": 50, "eval_episodes": 16}
     trainer = _train("3m", tmp_path, steps=2_000, eval_interval=2_000, **sets)
-    learned = trainer.progress.last_test["test_return_mean"]
-    rand = _random_return(trainer, 32)
-    print(f"roma 3m: greedy test return {learned:.3f}, random {rand:.3f}")
+    learned, rand = greedy_and_random(trainer, "roma 3m")
     assert learned >= 2.0 * rand, (learned, rand)
 
 
