@@ -44,15 +44,18 @@ WARMUP_S = 10.0  # Ray actor start-up, the first min_size episodes, torch warm-u
 
 
 def _timed(obj: Any, name: str, acc: dict[str, float]) -> None:
-    """Replace ``obj.name`` by a wrapper adding its wall time to ``acc[name]`` (and a count)."""
+    """Replace ``obj.name`` by a wrapper adding its wall time to ``acc[name]``, the calling
+    thread's CPU time to ``acc[name + "_cpu"]`` (wall well above CPU: the thread waited, for
+    a core or the GIL) and a count."""
     inner = getattr(obj, name)
 
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.thread_time()
         try:
             return inner(*args, **kwargs)
         finally:
             acc[name] = acc.get(name, 0.0) + time.perf_counter() - start
+            acc[name + "_cpu"] = acc.get(name + "_cpu", 0.0) + time.thread_time() - cpu
             acc[name + "_n"] = acc.get(name + "_n", 0) + 1
 
     setattr(obj, name, wrapper)
@@ -151,6 +154,7 @@ def _where_time_goes(t: dict[str, Any], rates: dict[str, float]) -> dict[str, An
     out: dict[str, Any] = {
         "learner_sample_ms": round(1000 * lt.get("sample", 0.0) / max(1, lt.get("sample_n", 0)), 2),
         "learner_update_ms": round(1000 * lt.get("update", 0.0) / n, 2),
+        "learner_update_cpu_ms": round(1000 * lt.get("update_cpu", 0.0) / n, 2),
         "learner_step_ms": round(1000 * lt.get("_update_once", 0.0) / n, 2),
         "learner_publish_ms": round(1000 * lt.get("_publish", 0.0) / publishes, 2),
         "learner_busy_frac": round(lt.get("_update_once", 0.0) / lt["wall"], 3),

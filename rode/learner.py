@@ -22,6 +22,7 @@ one timed-out episode is not all padded to its length.
 from __future__ import annotations
 
 import copy
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -381,6 +382,10 @@ class Learner:
             eps=config.rms_eps,
             foreach=True,
         )
+        # ROMA draws its roles from the global generator in both unrolls: in turn, so that
+        # a seed gives one run.
+        beside = config.learner_unroll_threads > 1 and config.algo != Algo.ROMA
+        self._beside = ThreadPoolExecutor(1, "target-unroll") if beside else None
         self.action_encoder: ActionEncoder | None = None
         self.encoder_optimizer: torch.optim.Optimizer | None = None
         if config.uses_roles:
@@ -512,9 +517,16 @@ class Learner:
         nets, target, cfg = self.networks, self.target, self.config
         x = nets.inputs(b.obs, one_hot_last_actions(b.actions, self.spec.n_actions))
         p = self.unroll.packing(b)
+
+        def target_hidden() -> Hidden:
+            with torch.no_grad():  # grad mode is per thread
+                return hidden_states(target, x, p, self.unroll)
+
+        # The target unroll on the second thread (``learner_unroll_threads``) while this one
+        # unrolls the online encoders.
+        pending = self._beside.submit(target_hidden) if self._beside else None
         h = hidden_states(nets, x, p, self.unroll)
-        with torch.no_grad():
-            h_target = hidden_states(target, x, p, self.unroll)
+        h_target = pending.result() if pending else target_hidden()
         agent_reward: torch.Tensor | None = None
         hsd_losses: dict[str, torch.Tensor] = {}
         hsd_logged: dict[str, torch.Tensor] = {}

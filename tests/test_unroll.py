@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from rode.actor import Actor
-from rode.config import Config, map_preset
+from rode.config import Config, ConfigError, map_preset
 from rode.envs.registry import make_env
 from rode.episode_buffer import collate
 from rode.learner import Learner
@@ -220,3 +220,36 @@ def test_the_learner_runs_its_networks_through_the_unroll_it_is_given() -> None:
     learner.td_losses(synthetic_batch(spec, config, batch=2, t=6, seed=0))
     # both encoders, online and target; Q of the taken, the online next and the target next
     assert sorted(calls) == ["action_values"] * 3 + ["encode"] * 4
+
+
+@pytest.mark.parametrize("algo", ["rode", "qmix", "qplex", "roma"])
+def test_the_target_unroll_beside_the_online_one_changes_no_number(algo: str) -> None:
+    """``learner_unroll_threads`` 2 runs the target networks' unroll on a second thread: the
+    weights after a few updates are bitwise those of the unroll in turn (ROMA, whose roles
+    draw from the global generator, keeps one thread so that a seed gives one run)."""
+    from services.bench.learner import synthetic_batch
+
+    name = "toy/rendezvous"
+    base = Config(**map_preset(name), map=name, algo=algo).validate()
+    spec = make_env(name, 1, seed=0).spec
+    runs = []
+    for threads in (1, 2):
+        torch.manual_seed(4)
+        config = Config(**{**base.to_dict(), "learner_unroll_threads": threads}).validate()
+        learner = Learner(spec, config)
+        assert (learner._beside is not None) == (threads == 2 and algo != "roma")
+        if config.uses_roles:
+            learner.apply_role_fit([[0, 3, 6], [1, 4, 7], [2, 5, 8]], env_steps=0)
+        for seed in range(3):
+            b = synthetic_batch(spec, config, batch=6, t=20, seed=seed, lengths=[3, 20])
+            if not config.uses_roles:
+                b.roles.zero_()  # one role: its whole action space
+            learner.update(b)
+        runs.append(learner.networks.state_dict())
+    for key, value in runs[0].items():
+        assert torch.equal(value, runs[1][key]), key
+
+
+def test_learner_unroll_threads_is_one_or_two() -> None:
+    with pytest.raises(ConfigError, match="learner_unroll_threads=3"):
+        Config(learner_unroll_threads=3).validate()

@@ -111,7 +111,9 @@ def run_learner(args: argparse.Namespace) -> int:
             raise UsageError("--ranks times ranks on the CPU; --device cuda times one learner")
 
         ranks = _int_list(args.ranks, "--ranks", args.batch, f"the batch ({args.batch})")
-        config = apply(config, {"learner_threads": torch.get_num_threads()}).validate()
+        # Each rank on one core, as the distributed learner runs them.
+        one_core = {"learner_threads": torch.get_num_threads(), "learner_unroll_threads": 1}
+        config = apply(config, one_core).validate()
         result = bench_ranks(spec, config, args.batch, t, args.repeats, ranks, lengths)
     else:
         result = bench_learner(spec, config, args.batch, t, args.repeats, lengths, args.device)

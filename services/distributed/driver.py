@@ -127,6 +127,8 @@ class RayLearner:
         cfg = config.to_dict()
         cpus = float(ray.cluster_resources().get("CPU", 1))
         ranks = config.learner_ranks
+        if ranks > 1:  # a core per rank: a second unroll thread would take another rank's
+            cfg["learner_unroll_threads"] = 1
         rank_cpus, worker_cpus = cpu_shares(cpus, ranks, options.actors)
         resources = {"num_cpus": rank_cpus, "num_gpus": options.learner_gpus}
         self._placement: PlacementGroup | None = None

@@ -32,7 +32,7 @@ from typing import Any
 from ray import tune
 
 from rode.checkpoint import Checkpoint, read_checkpoint, write_checkpoint
-from rode.config import Config
+from rode.config import Config, apply
 from rode.local_trainer import LocalTrainer
 from rode.reporting import RUN_FILES, rotate_run_files, trim_run_files
 from rode.training_loop import CheckpointSink, RowHook
@@ -178,8 +178,11 @@ def _train(
 
 
 def _resumed(spec: SweepSpec, point: dict[str, Any], ckpt: Checkpoint | None) -> Config:
-    """The trial's config, on the checkpoint's config when it continues from one."""
-    return spec.config(point, ckpt.metadata["config"] if ckpt else None)
+    """The trial's config, on the checkpoint's config when it continues from one; a second
+    unroll thread only for a trial given two cores (trials share the machine's)."""
+    config = spec.config(point, ckpt.metadata["config"] if ckpt else None)
+    threads = min(config.learner_unroll_threads, max(1, int(spec.cpus_per_trial)))
+    return apply(config, {"learner_unroll_threads": threads}).validate()
 
 
 def _in_run_dir(spec: SweepSpec, point: dict[str, Any], deadline: float | None) -> None:
