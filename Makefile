@@ -22,7 +22,7 @@ install: $(STAMP)
 # its test win is 0.84 at 60K (README, "Set-up").
 run: $(STAMP)
 	$(BIN)/rode train --map 3m --steps 60000 --run-dir runs/make-run --name make-run \
-		--set epsilon_reset_at_fit=false $(ARGS)
+		--set epsilon_reset_at_fit=false --set clustering_start_steps=20000 $(ARGS)
 
 test: $(STAMP)
 	$(BIN)/pytest -q $(ARGS)
