@@ -372,11 +372,12 @@ class Config(AlgoConfig):
     # torch threads for the learner; 0 = all cores. One is the safe default: on a shared or
     # busy machine more threads oversubscribe the cores and can slow an update tenfold.
     learner_threads: int = 1
-    # Threads an update unrolls the trajectory encoders on. With 2 the target networks' unroll
-    # runs beside the online one (torch ops release the GIL; the same numbers), on a core that
-    # a learner at samples-per-insert 32 leaves idle: an update 1.12-1.17x faster on 3m and
-    # 1.25-1.3x at T150. 1 runs them in turn: a learner with one core to itself (a sweep trial
-    # among others, a data-parallel rank per core).
+    # Python threads an update runs on. With 2 the second unrolls the target networks while
+    # the first unrolls the online ones, and runs the role level's backward pass beside the
+    # action level's (torch ops release the GIL; bitwise the same update), on a core that a
+    # learner at samples-per-insert 32 leaves idle: 1.4-1.6x per update on 3m and at T150.
+    # 1 runs them in turn: a learner with one core to itself (a sweep trial among others, a
+    # data-parallel rank per core).
     learner_unroll_threads: int = 2
     # Learner processes that share each update (distributed only; rode.data_parallel): each
     # computes its share of the batch's episodes and the gradients are summed, so N ranks
@@ -410,7 +411,7 @@ class Config(AlgoConfig):
         if self.learner_unroll_threads not in (1, 2):
             raise ConfigError(
                 f"learner_unroll_threads={self.learner_unroll_threads}: must be 1 (in turn) or 2"
-                " (the target networks beside the online ones)"
+                " (a second thread for the target unroll and the role level)"
             )
         if self.learner_ranks > self.batch_size:
             raise ConfigError(

@@ -384,8 +384,8 @@ class Learner:
         )
         # ROMA draws its roles from the global generator in both unrolls: in turn, so that
         # a seed gives one run.
-        beside = config.learner_unroll_threads > 1 and config.algo != Algo.ROMA
-        self._beside = ThreadPoolExecutor(1, "target-unroll") if beside else None
+        second = config.learner_unroll_threads > 1 and config.algo != Algo.ROMA
+        self._second = ThreadPoolExecutor(1, "learner-2") if second else None
         self.action_encoder: ActionEncoder | None = None
         self.encoder_optimizer: torch.optim.Optimizer | None = None
         if config.uses_roles:
@@ -514,6 +514,15 @@ class Learner:
 
     def td_losses(self, b: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The loss of steps 2-3 (action TD, plus role TD with roles) and the figures to log."""
+        action, role, logged = self.td_loss_parts(b)
+        return (action if role is None else action + role), logged
+
+    def td_loss_parts(
+        self, b: Batch
+    ) -> tuple[torch.Tensor, torch.Tensor | None, dict[str, torch.Tensor]]:
+        """Steps 2-3 as the action level's loss and the role level's (None without roles),
+        which no parameter shares: the action TD's reads the roles' hidden states without a
+        gradient. Then the figures to log."""
         nets, target, cfg = self.networks, self.target, self.config
         x = nets.inputs(b.obs, one_hot_last_actions(b.actions, self.spec.n_actions))
         p = self.unroll.packing(b)
@@ -524,7 +533,7 @@ class Learner:
 
         # The target unroll on the second thread (``learner_unroll_threads``) while this one
         # unrolls the online encoders.
-        pending = self._beside.submit(target_hidden) if self._beside else None
+        pending = self._second.submit(target_hidden) if self._second else None
         h = hidden_states(nets, x, p, self.unroll)
         h_target = pending.result() if pending else target_hidden()
         agent_reward: torch.Tensor | None = None
@@ -541,11 +550,13 @@ class Learner:
         if nets.roma is not None and h.roma is not None:
             penalties |= regularisers(nets.roma, x, h.roma, cfg, self.env_steps)
         logged = {"td_loss": td_loss, "q_taken_mean": q_taken, **penalties, **hsd_logged}
+        role_penalty = penalties.pop("role_attention_reg", None)  # on the role mixer
         loss = td_loss + sum(penalties.values()) if penalties else td_loss
         if h.role is None or h_target.role is None:  # QMIX/VDN/QPLEX: no roles, no role TD
-            return loss, logged
+            return loss, None, logged
         logged["role_td_loss"] = role_td_loss(nets, target, b, p, h.role, h_target.role, cfg)
-        return loss + logged["role_td_loss"], logged
+        role_loss = logged["role_td_loss"]
+        return loss, role_loss if role_penalty is None else role_loss + role_penalty, logged
 
     def update(self, b: Batch) -> dict[str, float]:
         """One learner step; returns the losses for logging.
@@ -559,10 +570,20 @@ class Learner:
         logged: dict[str, torch.Tensor] = {}
         if self.trains_action_encoder:
             logged["encoder_loss"] = self.train_forward_model(b)
-        loss, td_logged = self.td_losses(b)
+        action_loss, role_loss, td_logged = self.td_loss_parts(b)
         logged |= td_logged
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        if role_loss is None:
+            action_loss.backward()
+        elif self._second is not None:
+            # The two levels' backward passes share no parameter, so each gradient is the
+            # one backward of their sum would give, bitwise; the role level's on the second
+            # thread (the autograd engine runs a CPU graph on the thread that calls it).
+            pending = self._second.submit(role_loss.backward)
+            action_loss.backward()
+            pending.result()
+        else:
+            (action_loss + role_loss).backward()
         data_parallel.all_reduce_gradients(self.networks.parameters())
         grad_norm = torch.nn.utils.clip_grad_norm_(
             self.networks.parameters(), self.config.grad_clip

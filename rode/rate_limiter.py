@@ -29,21 +29,15 @@ class RateLimiter:
         batch_size: int,
         min_size: int,
         error_buffer: float | None = None,
-        burst: int = 1,
     ) -> None:
         """``samples_per_insert <= 0`` means unlimited: nobody ever waits on the ratio.
 
-        ``error_buffer`` is how far either side may run ahead of the ratio before it waits.
-        By default it is two batches or two episodes' samples, or the samples of ``burst``
-        episodes, whichever is most: an inserter that hands in ``burst`` episodes at once (a
-        rollout worker's collect) then leaves the learner work for the time it collects the
-        next ones; with two batches the learner on 3m stood idle 16% of the time.
+        ``error_buffer`` (default two batches or two episodes' samples, whichever is more) is
+        how far either side may run ahead of the ratio before it waits.
         """
         self.rho, self.batch_size, self.min_size = samples_per_insert, batch_size, min_size
         self.error_buffer = (
-            max(2.0 * max(samples_per_insert, batch_size), burst * samples_per_insert)
-            if error_buffer is None
-            else error_buffer
+            2.0 * max(samples_per_insert, batch_size) if error_buffer is None else error_buffer
         )
         self.inserts = 0  # committed: their episodes are in the buffer
         self.reserved = 0  # granted by await_insert, not committed yet

@@ -115,13 +115,3 @@ def test_close_releases_waiters() -> None:
     lim.close()
     t.join(timeout=2)
     assert result == [False]
-
-
-def test_a_burst_of_episodes_goes_in_without_waiting() -> None:
-    """An inserter that hands in ``burst`` episodes at once may put all of them in while the
-    learner still owes for earlier ones: the learner has work while the next burst comes."""
-    small = RateLimiter(samples_per_insert=32, batch_size=32, min_size=1)
-    large = RateLimiter(samples_per_insert=32, batch_size=32, min_size=1, burst=8)
-    assert (small.error_buffer, large.error_buffer) == (64, 256)
-    went_in = [sum(_insert(lim, timeout=0) for _ in range(10)) for lim in (small, large)]
-    assert went_in == [2, 8]  # nothing sampled: the learner owes 2 and 8 batches

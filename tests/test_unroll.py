@@ -222,22 +222,33 @@ def test_the_learner_runs_its_networks_through_the_unroll_it_is_given() -> None:
     assert sorted(calls) == ["action_values"] * 3 + ["encode"] * 4
 
 
-@pytest.mark.parametrize("algo", ["rode", "qmix", "qplex", "roma"])
-def test_the_target_unroll_beside_the_online_one_changes_no_number(algo: str) -> None:
-    """``learner_unroll_threads`` 2 runs the target networks' unroll on a second thread: the
-    weights after a few updates are bitwise those of the unroll in turn (ROMA, whose roles
-    draw from the global generator, keeps one thread so that a seed gives one run)."""
+@pytest.mark.parametrize(
+    ("algo", "mixer"),
+    [
+        ("rode", "qmix"),
+        ("rode", "qplex"),
+        ("qmix", "qmix"),
+        ("qplex", "qmix"),
+        ("roma", "qmix"),
+        ("hsd", "qmix"),
+    ],
+)
+def test_the_second_learner_thread_changes_no_number(algo: str, mixer: str) -> None:
+    """``learner_unroll_threads`` 2 runs the target networks' unroll, and the role level's
+    backward pass, on a second thread: the weights after a few updates are bitwise those of
+    one thread (ROMA, whose roles draw from the global generator, keeps one so that a seed
+    gives one run). RODE with QPLEX has an attention penalty on each level's mixer."""
     from services.bench.learner import synthetic_batch
 
     name = "toy/rendezvous"
-    base = Config(**map_preset(name), map=name, algo=algo).validate()
+    base = Config(**map_preset(name), map=name, algo=algo, mixer=mixer).validate()
     spec = make_env(name, 1, seed=0).spec
     runs = []
     for threads in (1, 2):
         torch.manual_seed(4)
         config = Config(**{**base.to_dict(), "learner_unroll_threads": threads}).validate()
         learner = Learner(spec, config)
-        assert (learner._beside is not None) == (threads == 2 and algo != "roma")
+        assert (learner._second is not None) == (threads == 2 and algo != "roma")
         if config.uses_roles:
             learner.apply_role_fit([[0, 3, 6], [1, 4, 7], [2, 5, 8]], env_steps=0)
         for seed in range(3):

@@ -11,9 +11,9 @@ in the output) and the timing ratios are like-for-like figures.
 
 On a small map an update is overhead more than arithmetic, so the output also counts the
 operator (aten) calls of one fused update, forward, backward and optimiser step together.
-The fused update is timed with its encoders unrolled in turn (``learner_unroll_threads`` 1)
-like the others, and once more with the target networks' unroll on a second thread beside
-the online one (``target_beside_ms``), which needs a second core. ``device`` cuda times the
+The fused update is timed on one learner thread (``learner_unroll_threads`` 1) like the
+others, and once more on two (``two_threads_ms``: the target unroll and the role level's
+backward pass on the second), which needs a second core. ``device`` cuda times the
 learner on a GPU (the batch is copied there once per update, as the distributed learner
 does), synchronising before each clock read.
 """
@@ -144,25 +144,25 @@ def bench_learner(
     device: str = "cpu",
 ) -> dict[str, Any]:
     torch.manual_seed(0)
-    in_turn = apply(config, {"learner_unroll_threads": 1})
-    fused = Learner(spec, in_turn, device=device)
-    padded = Learner(spec, in_turn, device=device, unroll=PaddedUnroll())
-    loop = Learner(spec, in_turn, device=device, unroll=LoopUnroll())
-    beside = Learner(spec, apply(config, {"learner_unroll_threads": 2}), device=device)
-    for learner in (padded, loop, beside):
+    one = apply(config, {"learner_unroll_threads": 1})
+    fused = Learner(spec, one, device=device)
+    padded = Learner(spec, one, device=device, unroll=PaddedUnroll())
+    loop = Learner(spec, one, device=device, unroll=LoopUnroll())
+    two = Learner(spec, apply(config, {"learner_unroll_threads": 2}), device=device)
+    for learner in (padded, loop, two):
         learner.networks.load_state_dict(fused.networks.state_dict())
         learner.target.load_state_dict(fused.target.state_dict())
-    for learner in (fused, padded, loop, beside):
+    for learner in (fused, padded, loop, two):
         phase_two(learner, spec, config)
     b = synthetic_batch(spec, config, batch, t, seed=0, lengths=lengths)
-    x_loss = _loss_difference([fused, padded, loop, beside], b)
+    x_loss = _loss_difference([fused, padded, loop, two], b)
     with FlopCounterMode(display=False) as counter, OpCounter() as ops:
         fused.update(b)
     gflop = counter.get_total_flops() / 1e9
     on = fused.device
     fused_ms = _time(lambda: fused.update(b), repeats, on)
     padded_ms = _time(lambda: padded.update(b), repeats, on)
-    beside_ms = _time(lambda: beside.update(b), repeats, on)
+    two_ms = _time(lambda: two.update(b), repeats, on)
     loop_ms = _time(lambda: loop.update(b), max(1, repeats // 2), on)
     peak = peak_gflops(on)
     achieved = gflop / (fused_ms / 1000)
@@ -183,8 +183,8 @@ def bench_learner(
         "updates_per_s": round(1000 / fused_ms, 2),
         "speedup": round(loop_ms / fused_ms, 3),
         "skip_padding_speedup": round(padded_ms / fused_ms, 3),
-        "target_beside_ms": round(beside_ms, 2),
-        "target_beside_speedup": round(fused_ms / beside_ms, 3),
+        "two_threads_ms": round(two_ms, 2),
+        "two_threads_speedup": round(fused_ms / two_ms, 3),
         "gflop_per_update": round(gflop, 3),
         "gflops_per_s": round(achieved, 2),
         "peak_gflops_per_s": round(peak, 2),

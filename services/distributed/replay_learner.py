@@ -72,10 +72,7 @@ class ReplayLearner:
         self.ranks = RankGroup(ranks, self.learner) if ranks else None
         self._pin = device == "cuda"  # page-locked batches copy to the GPU asynchronously
         self.buffer = EpisodeBuffer(cfg.buffer_size, cfg.seed, cfg.replay_float16)
-        # A collect hands in about one episode per env at once.
-        self.limiter = RateLimiter(
-            cfg.samples_per_insert, cfg.batch_size, cfg.batch_size, burst=cfg.num_envs
-        )
+        self.limiter = RateLimiter(cfg.samples_per_insert, cfg.batch_size, cfg.batch_size)
         self.env_steps = 0
         self.episodes = 0
         self.duplicates = 0
