@@ -11,12 +11,14 @@ went to stepping vs. waiting on ``insert`` (the rate limiter's back-pressure) an
     .venv/bin/python benchmarks/throughput.py            # full grid, ~15 min on 2 cores
     .venv/bin/python benchmarks/throughput.py --maps 3m --seconds 30
     .venv/bin/python benchmarks/throughput.py --maps 3s5z --spi 32 --actors 1 --learner-ranks 1 2
+    .venv/bin/python benchmarks/throughput.py --maps 3m --spi 32 --actors 1 --learner-threads 1 2
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import os
 import sys
@@ -157,7 +159,11 @@ def _where_time_goes(t: dict[str, Any], rates: dict[str, float]) -> dict[str, An
         "learner_update_cpu_ms": round(1000 * lt.get("update_cpu", 0.0) / n, 2),
         "learner_step_ms": round(1000 * lt.get("_update_once", 0.0) / n, 2),
         "learner_publish_ms": round(1000 * lt.get("_publish", 0.0) / publishes, 2),
-        "learner_busy_frac": round(lt.get("_update_once", 0.0) / lt["wall"], 3),
+        # After the warm-up: updates/s x the time of one (the share of the whole run would
+        # count the start-up before the first batch as idle).
+        "learner_busy_frac": round(
+            rates["learner_updates_per_s"] * lt.get("_update_once", 0.0) / n, 3
+        ),
         "insert_wait_s_learner_side": round(lt.get("await_insert", 0.0), 2),
     }
     workers = []
@@ -178,11 +184,19 @@ def _where_time_goes(t: dict[str, Any], rates: dict[str, float]) -> dict[str, An
 
 
 def run_cell(
-    map_name: str, spi: float, actors: int, ranks: int, envs: int, seconds: float, root: Path
+    map_name: str,
+    spi: float,
+    actors: int,
+    ranks: int,
+    threads: int,
+    envs: int,
+    seconds: float,
+    root: Path,
 ) -> dict[str, Any]:
     sets = {
         "steps": 10**9,
         "learner_ranks": ranks,
+        "learner_unroll_threads": threads,
         "samples_per_insert": spi,
         "num_envs": envs,
         "eval_interval": 10**9,  # one greedy eval at the start and one at the end only
@@ -191,7 +205,7 @@ def run_cell(
         "checkpoint_interval": 10**9,
     }
     config = build_config(map_name, map_preset(map_name), sets=sets)
-    name = f"tp-{map_name}-spi{spi:g}-a{actors}-r{ranks}"
+    name = f"tp-{map_name}-spi{spi:g}-a{actors}-r{ranks}-t{threads}"
     options = DistributedOptions(actors=actors, run=name)
     load = os.getloadavg()[0]
     bench = BenchLearner(config, options, seconds)
@@ -203,6 +217,7 @@ def run_cell(
         "samples_per_insert": spi,
         "actors": actors,
         "learner_ranks": ranks,
+        "learner_threads": threads,
         "envs_per_actor": envs,
         "load_avg_1m_before": round(load, 2),
         **rates,
@@ -227,17 +242,18 @@ def plot(cells: list[dict[str, Any]], out: Path) -> None:
     import matplotlib.pyplot as plt
 
     maps = list(dict.fromkeys(c["map"] for c in cells))
-    series = sorted({(c["samples_per_insert"], c["actors"], c["learner_ranks"]) for c in cells})
+    key = ("samples_per_insert", "actors", "learner_ranks", "learner_threads")
+    series = sorted({tuple(c.get(k, 1) for k in key) for c in cells})
     fig, ax = plt.subplots(figsize=(8, 4))
     width = 0.8 / max(1, len(series))
-    for i, (spi, actors, ranks) in enumerate(series):
+    for i, (spi, actors, ranks, threads) in enumerate(series):
         ys = [
             next(
                 (
                     c["env_steps_per_s"]
                     for c in cells
-                    if (c["map"], c["samples_per_insert"], c["actors"], c["learner_ranks"])
-                    == (m, spi, actors, ranks)
+                    if c["map"] == m
+                    and tuple(c.get(k, 1) for k in key) == (spi, actors, ranks, threads)
                 ),
                 0,
             )
@@ -245,7 +261,7 @@ def plot(cells: list[dict[str, Any]], out: Path) -> None:
         ]
         xs = [j + i * width for j in range(len(maps))]
         spi_text = "unlimited" if spi <= 0 else f"{spi:g}"
-        label = f"SPI {spi_text}, {actors} actor(s), {ranks} learner rank(s)"
+        label = f"SPI {spi_text}, {actors} actor(s), {ranks} rank(s), {threads} thread(s)"
         ax.bar(xs, ys, width, label=label)
     ax.set_xticks([j + 0.4 - width / 2 for j in range(len(maps))], maps)
     ax.set_ylabel("inserted env steps / s")
@@ -263,6 +279,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--spi", nargs="+", type=float, default=[32.0, 0.0])
     p.add_argument("--actors", nargs="+", type=int, default=[1, 2])
     p.add_argument("--learner-ranks", nargs="+", type=int, default=[1])
+    p.add_argument(
+        "--learner-threads",
+        nargs="+",
+        type=int,
+        default=[2],
+        help="learner_unroll_threads (a rank count above 1 makes it 1)",
+    )
     p.add_argument("--envs", type=int, default=32, help="envs per actor (rode bench actor's B)")
     p.add_argument("--seconds", type=float, default=50.0, help="wall time per cell")
     p.add_argument("--out", default=str(RESULTS / "throughput.json"))
@@ -271,15 +294,19 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     cells = []
     with tempfile.TemporaryDirectory(prefix="rode-tp-") as tmp:
-        for map_name in args.maps:
-            for spi in args.spi:
-                for actors in args.actors:
-                    for ranks in args.learner_ranks:
-                        cell = run_cell(
-                            map_name, spi, actors, ranks, args.envs, args.seconds, Path(tmp)
-                        )
-                        print(json.dumps(cell), file=sys.stderr, flush=True)
-                        cells.append(cell)
+        # Ranks run one thread each (as the driver runs them: a core per rank).
+        grid = dict.fromkeys(
+            (m, spi, actors, ranks, 1 if ranks > 1 else threads)
+            for m, spi, actors, ranks, threads in itertools.product(
+                args.maps, args.spi, args.actors, args.learner_ranks, args.learner_threads
+            )
+        )
+        for map_name, spi, actors, ranks, threads in grid:
+            cell = run_cell(
+                map_name, spi, actors, ranks, threads, args.envs, args.seconds, Path(tmp)
+            )
+            print(json.dumps(cell), file=sys.stderr, flush=True)
+            cells.append(cell)
     result = {
         "command": "python benchmarks/throughput.py " + " ".join(argv or sys.argv[1:]),
         "cpus": os.cpu_count(),
