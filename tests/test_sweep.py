@@ -14,6 +14,7 @@ import sys
 import time
 from importlib.util import find_spec
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import pytest
@@ -282,3 +283,20 @@ def test_a_search_space_is_checked_at_its_ends(tmp_path: Path) -> None:
     }
     assert spec.trial_name(points[0]).startswith("t-toy-rendezvous-qmix-s0-")
     assert spec.trial_name(points[0]) != spec.trial_name(points[1])
+
+
+@pytest.mark.parametrize(("cpus", "threads"), [(1, 1), (0.5, 1), (2, 2), (4, 2)])
+def test_a_trial_gets_a_second_learner_thread_only_with_two_cores(
+    tmp_path: Path, cpus: float, threads: int
+) -> None:
+    """Trials share the machine's cores: one given a core unrolls in turn, also when it
+    continues from a checkpoint whose config predates the key."""
+    from services.sweep.trial import _resumed
+
+    spec = parse_spec(_spec(tmp_path, grid={"seed": [0]}, cpus_per_trial=cpus))
+    point = spec.points()[0]
+    assert _resumed(spec, point, None).learner_unroll_threads == threads
+    old = spec.config(point).to_dict()
+    del old["learner_unroll_threads"]
+    kept = SimpleNamespace(metadata={"config": old})  # what _resumed reads of a checkpoint
+    assert _resumed(spec, point, kept).learner_unroll_threads == threads  # type: ignore[arg-type]
