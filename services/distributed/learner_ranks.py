@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import datetime
 import socket
-from typing import Any
+from typing import Any, NamedTuple
 
 import ray
 import torch
@@ -93,6 +93,13 @@ class LearnerRank:
             dist.destroy_process_group()
 
 
+class Dealt(NamedTuple):
+    """A batch dealt out: rank 0's share, and every other rank's in the object store."""
+
+    own: Batch
+    others: list[ray.ObjectRef]
+
+
 class RankGroup:
     """Rank 0's side: the other ranks as one, for the ``ReplayLearner``."""
 
@@ -125,12 +132,19 @@ class RankGroup:
         ckpt = ray.put(self.learner.checkpoint())
         self._wait([r.restore.remote(ckpt) for r in self.ranks])
 
-    def update(self, batch: Batch) -> dict[str, float]:
-        """One update of ``batch`` over all ranks; the whole batch's figures."""
+    def deal(self, batch: Batch) -> Dealt:
+        """Cut ``batch`` into the ranks' shares and put the others' in the object store: the
+        replay learner's prefetch thread does it while the current update runs, so copying
+        the shares (6-21 ms on 3s5z) is off the update's path."""
         own, *others = shard_indices(batch.lengths, self.world)
-        calls = [r.update.remote(shard(batch, i)) for r, i in zip(self.ranks, others, strict=True)]
+        return Dealt(shard(batch, own), [ray.put(shard(batch, i)) for i in others])
+
+    def update(self, batch: Batch | Dealt) -> dict[str, float]:
+        """One update of ``batch`` over all ranks; the whole batch's figures."""
+        own, others = batch if isinstance(batch, Dealt) else self.deal(batch)
+        calls = [r.update.remote(ref) for r, ref in zip(self.ranks, others, strict=True)]
         try:
-            result = self.learner.update(shard(batch, own))
+            result = self.learner.update(own)
         except RuntimeError:  # the collective broke: say which rank took it down
             self._wait(calls, timeout=10.0)
             raise

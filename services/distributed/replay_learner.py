@@ -44,7 +44,7 @@ from rode.reporting import role_counts
 from rode.training_loop import LearnerStats
 from services.clustering import make_clusterer
 from services.distributed import metrics
-from services.distributed.learner_ranks import RankGroup, learner_device
+from services.distributed.learner_ranks import Dealt, RankGroup, learner_device
 
 RECENT_EPISODES = 100
 
@@ -88,7 +88,7 @@ class ReplayLearner:
         self._net_lock = threading.Lock()  # the networks: updates vs. checkpoints
         self._stop = threading.Event()
         self._error: str | None = None
-        self._batches: queue.Queue[tuple[Batch, int]] = queue.Queue(maxsize=1)
+        self._batches: queue.Queue[tuple[Batch | Dealt, int]] = queue.Queue(maxsize=1)
         self._outbox: queue.Queue[dict[str, torch.Tensor]] = queue.Queue(maxsize=1)
         self._threads = [
             threading.Thread(target=self._guarded(loop), daemon=True)
@@ -199,10 +199,11 @@ class ReplayLearner:
             if not self.limiter.await_sample(timeout=0.2):
                 continue
             with self._lock:
-                batch = self.buffer.sample(cfg.batch_size)
+                sampled = self.buffer.sample(cfg.batch_size)
                 env_steps = self.env_steps
             if self._pin:
-                batch = batch.pin_memory()
+                sampled = sampled.pin_memory()
+            batch = self.ranks.deal(sampled) if self.ranks else sampled
             while not self._stop.is_set():
                 try:
                     self._batches.put((batch, env_steps), timeout=0.2)
@@ -218,11 +219,15 @@ class ReplayLearner:
                 continue
             self._update_once(batch, env_steps)
 
-    def _update_once(self, batch: Batch, env_steps: int) -> None:
+    def _update_once(self, batch: Batch | Dealt, env_steps: int) -> None:
         cfg, learner = self.config, self.learner
         start = time.perf_counter()
         with self._net_lock:
-            result = self.ranks.update(batch) if self.ranks else learner.update(batch)
+            if self.ranks:
+                result = self.ranks.update(batch)
+            else:
+                assert isinstance(batch, Batch)
+                result = learner.update(batch)
             request = learner.role_fit_request(env_steps)
             if request is None and learner.updates % cfg.publish_interval == 0:
                 self._offer(self._snapshot())
