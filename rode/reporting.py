@@ -18,12 +18,6 @@ import torch
 from rode.config import Config
 from rode.envs.base import EnvSpec
 from rode.episode_buffer import Episode
-from rode.plots import (
-    plot_action_representations,
-    plot_learning_curves,
-    plot_role_usage,
-    read_metrics,
-)
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -282,6 +276,15 @@ def write_run_plots(
     action_repr: torch.Tensor,
     spaces: list[list[int]],
 ) -> None:
+    # matplotlib when the plots are drawn: rollout workers import this module for role_counts,
+    # and matplotlib took 0.65 s of each one's start-up.
+    from rode.plots import (
+        plot_action_representations,
+        plot_learning_curves,
+        plot_role_usage,
+        read_metrics,
+    )
+
     rows = read_metrics(run_dir / "metrics.jsonl")
     title = f"{config.algo} on {config.map}"
     plot_learning_curves(rows, run_dir / "learning_curves.png", title, spec.reports_wins)

@@ -39,9 +39,6 @@ from functools import partial
 from typing import Protocol
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
-from sklearn.cluster import KMeans
-from sklearn.metrics import silhouette_score
 
 from rode.config import AUTO_MAX_ROLES, OutlierRule, decode_choice
 from rode.envs.base import ActionKind
@@ -61,7 +58,13 @@ class RoleFit:
     inertia: float
 
 
+# sklearn and scipy are imported where a fit runs: every learner, rollout worker and driver
+# imports this module, and sklearn alone took 1.4 s of each one's start-up.
+
+
 def _kmeans(z: np.ndarray, k: int, seed: int) -> tuple[np.ndarray, np.ndarray, float]:
+    from sklearn.cluster import KMeans
+
     km = KMeans(n_clusters=k, n_init=10, random_state=seed).fit(z)
     return km.labels_.astype(np.int64), km.cluster_centers_, float(km.inertia_)
 
@@ -70,6 +73,8 @@ def _silhouette(z: np.ndarray, labels: np.ndarray) -> float:
     n_labels = len(np.unique(labels))
     if n_labels < 2 or n_labels >= len(z):
         return 0.0
+    from sklearn.metrics import silhouette_score
+
     return float(silhouette_score(z, labels))
 
 
@@ -139,6 +144,8 @@ def place_on_heads(
     roles left over take fresh heads (beyond ``previous``), and only once those run out the
     masked ones.
     """
+    from scipy.optimize import linear_sum_assignment
+
     used = [j for j, p in enumerate(previous) if p]
     slots: list[int | None] = [None] * max(heads, len(previous))
     if used and roles:
