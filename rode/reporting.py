@@ -246,6 +246,7 @@ class RunRecord:
 
 
 def run_metadata(
+    name: str,
     config: Config,
     spec: EnvSpec,
     env_steps: int,
@@ -253,8 +254,11 @@ def run_metadata(
     role_space_version: int,
     last_test: dict[str, float],
 ) -> dict[str, Any]:
-    """Checkpoint metadata: enough to rebuild the networks and to rank versions."""
+    """Checkpoint metadata: enough to rebuild the networks, to rank versions, and to name the
+    run that ``rode train --resume`` continues (a checkpoint a sweep writes into its run dir
+    is read back without the registry, which would otherwise add the name)."""
     return {
+        "name": name,
         "map": config.map,
         "algo": config.algo,
         "ablation": config.ablation,

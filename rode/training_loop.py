@@ -173,7 +173,7 @@ class TrainingLoop:
         on_row: RowHook | None = None,
     ) -> None:
         self.config, self.spec, self.handle, self.sink = config, spec, handle, sink
-        self.on_row = on_row
+        self.name, self.on_row = name, on_row
         self._new_row: dict[str, Any] | None = None  # logged since on_row last ran
         self._handed_checkpoint: str | None = None  # the checkpoint on_row was last given
         self.run_dir, self.quiet = Path(run_dir), quiet
@@ -214,6 +214,7 @@ class TrainingLoop:
         stats = self.handle.stats()
         ckpt = self.handle.checkpoint()
         ckpt.metadata = run_metadata(
+            self.name,
             self.config,
             self.spec,
             stats.env_steps,

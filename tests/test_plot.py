@@ -335,7 +335,7 @@ def test_render_untrained_checkpoint_writes_gif(
     config = Config(**map_preset("3m"), map="3m").validate()
     env = make_env("3m", 1, 0)
     ckpt = Learner(env.spec, config).checkpoint()
-    ckpt.metadata = run_metadata(config, env.spec, 0, 0, 0, {})
+    ckpt.metadata = run_metadata("t", config, env.spec, 0, 0, 0, {})
     registry = f"file://{tmp_path / 'reg'}"
     version = open_registry(registry).save("r3m", ckpt)
     info = run_info(

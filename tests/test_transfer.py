@@ -46,7 +46,7 @@ def corridor_checkpoint(**overrides: object) -> Checkpoint:
     networks.role_masks.zero_()
     for role, actions in enumerate(SPACES):
         networks.role_masks[role, actions] = True
-    metadata = run_metadata(config, spec, 0, 0, 1, {})
+    metadata = run_metadata("t", config, spec, 0, 0, 1, {})
     return Checkpoint(metadata, {"networks": networks.state_dict()})
 
 

@@ -10,6 +10,7 @@ Jobs and replies cross the pipes as JSON lines, never as pickles.
 from __future__ import annotations
 
 import contextlib
+import importlib
 import json
 import os
 import queue
@@ -40,6 +41,11 @@ class PoolBusy(Exception):
 
 def _serve_stdio() -> None:
     """The worker's loop: one JSON job per line on stdin, one JSON reply per line on stdout."""
+    # What a fit imports loads before the worker says it is ready: the pool's time cap is
+    # for the fit, and sklearn's import alone can take more than a second.
+    for module in ("scipy.optimize", "sklearn.cluster", "sklearn.metrics"):
+        importlib.import_module(module)
+
     out = os.fdopen(os.dup(sys.stdout.fileno()), "w")
     sys.stdout = sys.stderr  # stray prints must not corrupt the protocol
     out.write('{"ready": true}\n')
