@@ -310,18 +310,27 @@ def attention_logit_penalty(
     return masked_mean(logits.pow(2).mean(-1).sum(-1), exists)
 
 
-def attention_penalties(nets: RodeNetworks, b: Batch, config: Config) -> dict[str, torch.Tensor]:
+def attention_penalties(
+    nets: RodeNetworks, b: Batch, config: Config
+) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
     """``qplex_attention_reg`` times the penalty of each QPLEX mixer, on the states it mixes
-    in (every step; the role blocks' starts); {} without QPLEX."""
+    in: the action level's (every step) and the role level's (the role blocks' starts), each
+    {} where that level's mixer is not QPLEX. Apart, since each joins its own level's loss."""
     t, c = b.max_t, config.role_interval
-    mixers = {"attention_reg": (nets.mixer, b.state[:, :t], b.filled)}
-    if nets.uses_roles:
-        mixers["role_attention_reg"] = (nets.role_mixer, b.state[:, :t:c], b.filled[:, ::c])
-    return {
-        key: config.qplex_attention_reg * attention_logit_penalty(mixer, state, exists)
-        for key, (mixer, state, exists) in mixers.items()
-        if isinstance(mixer, QPLEXMixer)
-    }
+
+    def penalty(
+        key: str, mixer: torch.nn.Module, state: torch.Tensor, exists: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        if not isinstance(mixer, QPLEXMixer):
+            return {}
+        return {key: config.qplex_attention_reg * attention_logit_penalty(mixer, state, exists)}
+
+    action = penalty("attention_reg", nets.mixer, b.state[:, :t], b.filled)
+    if not nets.uses_roles:
+        return action, {}
+    return action, penalty(
+        "role_attention_reg", nets.role_mixer, b.state[:, :t:c], b.filled[:, ::c]
+    )
 
 
 def check_env_supports(config: Config, spec: EnvSpec) -> None:
@@ -546,17 +555,22 @@ class Learner:
         td_loss, q_taken = action_td_loss(
             nets, target, b, p, h, h_target, cfg, self.unroll, agent_reward
         )
-        penalties = attention_penalties(nets, b, cfg) | hsd_losses
+        penalties, role_penalties = attention_penalties(nets, b, cfg)
+        penalties |= hsd_losses
         if nets.roma is not None and h.roma is not None:
             penalties |= regularisers(nets.roma, x, h.roma, cfg, self.env_steps)
-        logged = {"td_loss": td_loss, "q_taken_mean": q_taken, **penalties, **hsd_logged}
-        role_penalty = penalties.pop("role_attention_reg", None)  # on the role mixer
+        logged = {"td_loss": td_loss, "q_taken_mean": q_taken, **penalties, **role_penalties}
+        logged |= hsd_logged
         loss = td_loss + sum(penalties.values()) if penalties else td_loss
         if h.role is None or h_target.role is None:  # QMIX/VDN/QPLEX: no roles, no role TD
             return loss, None, logged
         logged["role_td_loss"] = role_td_loss(nets, target, b, p, h.role, h_target.role, cfg)
         role_loss = logged["role_td_loss"]
-        return loss, role_loss if role_penalty is None else role_loss + role_penalty, logged
+        return (
+            loss,
+            role_loss + sum(role_penalties.values()) if role_penalties else role_loss,
+            logged,
+        )
 
     def update(self, b: Batch) -> dict[str, float]:
         """One learner step; returns the losses for logging.
