@@ -17,9 +17,10 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# 60K steps end before the released code's epsilon, reset to 1 at the role fit (50K), is
-# annealed again (0.05 at 120K), which leaves the demo's last test at 0; without the reset
-# its test win is 0.84 at 60K (README, "Set-up").
+# A demo that ends at 60K (README, "Set-up"): the roles are fitted at 20K, not the paper's
+# 50K, so it ends 40K steps into the role phase (at 50K three runs ended at test win 0.84,
+# 0.50 and 0.09), and without the released code's epsilon reset at the fit, whose second
+# anneal would run past the end.
 run: $(STAMP)
 	$(BIN)/rode train --map 3m --steps 60000 --run-dir runs/make-run --name make-run \
 		--set epsilon_reset_at_fit=false --set clustering_start_steps=20000 $(ARGS)
