@@ -235,9 +235,10 @@ def test_the_learner_runs_its_networks_through_the_unroll_it_is_given() -> None:
 )
 def test_the_second_learner_thread_changes_no_number(algo: str, mixer: str) -> None:
     """``learner_unroll_threads`` 2 runs the target networks' unroll, and the role level's
-    backward pass, on a second thread: the weights after a few updates are bitwise those of
-    one thread (ROMA, whose roles draw from the global generator, keeps one so that a seed
-    gives one run). RODE with QPLEX has an attention penalty on each level's mixer."""
+    backward pass, on a second thread: the weights (the forward model's too) and the figures
+    after updates on either side of the role fit are bitwise those of one thread (ROMA, whose
+    roles draw from the global generator, keeps one so that a seed gives one run). RODE with
+    QPLEX has an attention penalty on each level's mixer."""
     from services.bench.learner import synthetic_batch
 
     name = "toy/rendezvous"
@@ -249,16 +250,22 @@ def test_the_second_learner_thread_changes_no_number(algo: str, mixer: str) -> N
         config = Config(**{**base.to_dict(), "learner_unroll_threads": threads}).validate()
         learner = Learner(spec, config)
         assert (learner._second is not None) == (threads == 2 and algo != "roma")
-        if config.uses_roles:
-            learner.apply_role_fit([[0, 3, 6], [1, 4, 7], [2, 5, 8]], env_steps=0)
-        for seed in range(3):
+        losses = []
+        for seed in range(5):
+            if seed == 2 and config.uses_roles:
+                learner.apply_role_fit([[0, 3, 6], [1, 4, 7], [2, 5, 8]], env_steps=0)
             b = synthetic_batch(spec, config, batch=6, t=20, seed=seed, lengths=[3, 20])
             if not config.uses_roles:
                 b.roles.zero_()  # one role: its whole action space
-            learner.update(b)
-        runs.append(learner.networks.state_dict())
-    for key, value in runs[0].items():
-        assert torch.equal(value, runs[1][key]), key
+            losses.append(learner.update(b))
+        assert ("encoder_loss" in losses[0]) == config.uses_roles
+        state = learner.networks.state_dict()
+        if learner.action_encoder is not None:
+            state |= {f"encoder.{k}": v for k, v in learner.action_encoder.state_dict().items()}
+        runs.append((state, losses))
+    assert runs[0][1] == runs[1][1]
+    for key, value in runs[0][0].items():
+        assert torch.equal(value, runs[1][0][key]), key
 
 
 def test_learner_unroll_threads_is_one_or_two() -> None:
