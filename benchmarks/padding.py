@@ -45,7 +45,7 @@ def _learners(path: str) -> tuple[Learner, Learner, Config, Any]:
 def _ms_per_update(learner: Learner, batches: list[Batch]) -> float:
     start = time.perf_counter()
     for b in batches:
-        learner.update(b)
+        learner.update(b, 0)
     return (time.perf_counter() - start) / len(batches) * 1000
 
 
@@ -66,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     env.close()
     batches = [buffer.sample(config.batch_size) for _ in range(args.batches)]
     with torch.no_grad():
-        loss_diff = abs(float(skipping.td_losses(batches[0])[0] - padded.td_losses(batches[0])[0]))
+        losses = [float(learner.td_losses(batches[0], 0)[0]) for learner in (skipping, padded)]
+        loss_diff = abs(losses[0] - losses[1])
     times: dict[str, list[float]] = {"skipping": [], "padded": []}
     for _ in range(args.rounds):
         times["skipping"].append(_ms_per_update(skipping, batches))

@@ -414,7 +414,6 @@ class Learner:
         self.role_action_spaces: list[list[int]] = []
         self.clustering_failures = 0
         self.next_fit_step = config.clustering_start_steps
-        self.env_steps = 0  # the env steps taken when last told (ROMA's w_D schedule reads it)
 
     # -- action representations and role action spaces ---------------------------------------
 
@@ -449,11 +448,9 @@ class Learner:
         """The clustering job due at ``env_steps`` (t_e, then every refit interval), or None.
 
         It holds a copy of {z_a}, so the networks may keep training during the fit. Until
-        ``apply_role_fit`` runs, the same fit stays due. Both wirings ask after their updates,
-        so this is where the learner learns the env-step count.
+        ``apply_role_fit`` runs, the same fit stays due.
         """
         cfg = self.config
-        self.env_steps = env_steps
         if not cfg.uses_roles or env_steps < self.next_fit_step:
             return None
         if self.role_space_version > 0 and cfg.refit_interval <= 0:
@@ -521,17 +518,17 @@ class Learner:
         self._publish_action_repr(encoder)
         return loss.detach()
 
-    def td_losses(self, b: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    def td_losses(self, b: Batch, env_steps: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The loss of steps 2-3 (action TD, plus role TD with roles) and the figures to log."""
-        action, role, logged = self.td_loss_parts(b)
+        action, role, logged = self.td_loss_parts(b, env_steps)
         return (action if role is None else action + role), logged
 
     def td_loss_parts(
-        self, b: Batch
+        self, b: Batch, env_steps: int
     ) -> tuple[torch.Tensor, torch.Tensor | None, dict[str, torch.Tensor]]:
         """Steps 2-3 as the action level's loss and the role level's (None without roles),
         which no parameter shares: the action TD's reads the roles' hidden states without a
-        gradient. Then the figures to log."""
+        gradient. Then the figures to log. HSD's alpha and ROMA's w_D follow ``env_steps``."""
         nets, target, cfg = self.networks, self.target, self.config
         x = nets.inputs(b.obs, one_hot_last_actions(b.actions, self.spec.n_actions))
         p = self.unroll.packing(b)
@@ -550,7 +547,7 @@ class Learner:
         hsd_logged: dict[str, torch.Tensor] = {}
         if nets.skill_decoder is not None:
             agent_reward, hsd_losses, hsd_logged = low_level_rewards(
-                nets.skill_decoder, b, cfg, self.env_steps
+                nets.skill_decoder, b, cfg, env_steps
             )
         td_loss, q_taken = action_td_loss(
             nets, target, b, p, h, h_target, cfg, self.unroll, agent_reward
@@ -558,7 +555,7 @@ class Learner:
         penalties, role_penalties = attention_penalties(nets, b, cfg)
         penalties |= hsd_losses
         if nets.roma is not None and h.roma is not None:
-            penalties |= regularisers(nets.roma, x, h.roma, cfg, self.env_steps)
+            penalties |= regularisers(nets.roma, x, h.roma, cfg, env_steps)
         logged = {"td_loss": td_loss, "q_taken_mean": q_taken, **penalties, **role_penalties}
         logged |= hsd_logged
         loss = td_loss + sum(penalties.values()) if penalties else td_loss
@@ -572,8 +569,9 @@ class Learner:
             logged,
         )
 
-    def update(self, b: Batch) -> dict[str, float]:
-        """One learner step; returns the losses for logging.
+    def update(self, b: Batch, env_steps: int) -> dict[str, float]:
+        """One learner step on ``b``, sampled when ``env_steps`` env steps had been taken (the
+        clock of HSD's and ROMA's schedules); returns the losses for logging.
 
         With data-parallel ranks (``rode.data_parallel``) ``b`` is this rank's share of the
         batch: the gradients are summed before the clip, and the logged figures are summed
@@ -584,7 +582,7 @@ class Learner:
         logged: dict[str, torch.Tensor] = {}
         if self.trains_action_encoder:
             logged["encoder_loss"] = self.train_forward_model(b)
-        action_loss, role_loss, td_logged = self.td_loss_parts(b)
+        action_loss, role_loss, td_logged = self.td_loss_parts(b, env_steps)
         logged |= td_logged
         self.optimizer.zero_grad(set_to_none=True)
         if role_loss is None:
@@ -634,7 +632,6 @@ class Learner:
                     "updates": self.updates,
                     "clustering_failures": self.clustering_failures,
                     "next_fit_step": int(self.next_fit_step),
-                    "env_steps": self.env_steps,
                 },
             },
         )
@@ -669,4 +666,3 @@ class Learner:
         self.updates = state["updates"]
         self.clustering_failures = state["clustering_failures"]
         self.next_fit_step = state["next_fit_step"]
-        self.env_steps = state.get("env_steps", 0)  # checkpoints before ROMA lack it

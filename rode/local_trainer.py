@@ -87,7 +87,8 @@ class InProcessLearner:
         self.episodes += len(finished)
         self._episodes.extend(finished)
         while self.limiter.try_sample():
-            for key, value in learner.update(self.buffer.sample(cfg.batch_size)).items():
+            batch = self.buffer.sample(cfg.batch_size)
+            for key, value in learner.update(batch, self.env_steps).items():
                 self._losses.setdefault(key, []).append(value)
         learner.maybe_fit_roles(self.env_steps)
         return Clock(self.env_steps, self.episodes, learner.role_space_version)

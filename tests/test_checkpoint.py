@@ -50,9 +50,9 @@ def trained() -> Trained:
     learner = Learner(env.spec, config)
     batch = collate(run_episodes(Actor(env, learner.networks, 5, seed=0), 8, epsilon=1.0))
     for _ in range(3):
-        learner.update(batch)
+        learner.update(batch, 0)
     assert learner.maybe_fit_roles(config.clustering_start_steps)
-    learner.update(batch)
+    learner.update(batch, 0)
     return learner, batch, config
 
 
@@ -79,8 +79,8 @@ def test_round_trip_gives_identical_q_values(trained: Trained, tmp_path: Path) -
     assert torch.equal(fresh.networks.role_masks, learner.networks.role_masks)
     # the optimiser continues exactly: one more identical update on both gives equal weights
     torch.manual_seed(1)
-    learner.update(batch)
-    fresh.update(batch)
+    learner.update(batch, 0)
+    fresh.update(batch, 0)
     q_a, _ = q_values(learner.networks, batch)
     q_b, _ = q_values(fresh.networks, batch)
     assert torch.equal(q_a, q_b)

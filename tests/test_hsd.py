@@ -149,8 +149,8 @@ def test_hsd_learns_3m_above_random(tmp_path: Path) -> None:
 
 
 def test_an_hsd_checkpoint_resumes_exactly(tmp_path: Path) -> None:
-    """The decoder is in the state dict and the env-step clock (which alpha reads) in the
-    checkpoint: a restored learner gives the same losses and weights after one more update."""
+    """The decoder is in the state dict: a restored learner, told the same env-step clock
+    (which alpha reads), gives the same losses and weights after one more update."""
     name = "toy/rendezvous"
     sets = {"batch_size": 8, "algo": "hsd", "hsd_intrinsic_start": 0}
     config = build_config(name, map_preset(name), sets=sets)
@@ -158,17 +158,15 @@ def test_an_hsd_checkpoint_resumes_exactly(tmp_path: Path) -> None:
     torch.manual_seed(0)
     learner = Learner(env.spec, config)
     batch = collate(run_episodes(Actor(env, learner.networks, 5, seed=0), 8, epsilon=1.0))
-    learner.update(batch)
-    learner.role_fit_request(123_456)
-    ours = learner.update(batch)
-    assert ours["hsd_alpha"] < 1.0
+    first = learner.update(batch, 0)
+    ours = learner.update(batch, 123_456)
+    assert first["hsd_alpha"] == 1.0 > ours["hsd_alpha"]
     assert any(k.startswith("skill_decoder.lstm.") for k in learner.networks.state_dict())
     write_checkpoint(tmp_path / "ckpt", learner.checkpoint())
     torch.manual_seed(1)
     fresh = Learner(env.spec, config)
     fresh.restore(read_checkpoint(tmp_path / "ckpt"))
-    assert fresh.env_steps == 123_456
-    assert learner.update(batch) == fresh.update(batch)
+    assert learner.update(batch, 123_456) == fresh.update(batch, 123_456)
     for a, b in zip(
         learner.networks.state_dict().values(), fresh.networks.state_dict().values(), strict=True
     ):

@@ -33,9 +33,9 @@ def _updates(learner: Learner, update, apply_fit) -> list[dict[str, float]]:
         for i in range(6)
     ]
     spaces = [[0, 1, 2], [3, 4, 5], list(range(6, spec.n_actions))]
-    figures = [update(b) for b in batches[:3]]
+    figures = [update(b, 0) for b in batches[:3]]
     apply_fit(spaces, 1000)
-    return figures + [update(b) for b in batches[3:]]
+    return figures + [update(b, 0) for b in batches[3:]]
 
 
 def _params(ckpt: Checkpoint) -> dict[str, torch.Tensor]:

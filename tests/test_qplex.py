@@ -239,16 +239,16 @@ def test_a_qplex_checkpoint_resumes_exactly(sets: dict[str, str], tmp_path: Path
     torch.manual_seed(0)
     learner = Learner(env.spec, config)
     batch = collate(run_episodes(Actor(env, learner.networks, 5, seed=0), 8, epsilon=1.0))
-    learner.update(batch)
+    learner.update(batch, 0)
     if config.uses_roles:
         assert learner.maybe_fit_roles(config.clustering_start_steps)
-    learner.update(batch)
+    learner.update(batch, 0)
     assert any(k.startswith("mixer.psi") for k in learner.networks.state_dict())
     write_checkpoint(tmp_path / "ckpt", learner.checkpoint())
     torch.manual_seed(1)
     fresh = Learner(env.spec, config)
     fresh.restore(read_checkpoint(tmp_path / "ckpt"))
-    assert learner.update(batch) == fresh.update(batch)
+    assert learner.update(batch, 0) == fresh.update(batch, 0)
     for a, b in zip(
         learner.networks.state_dict().values(), fresh.networks.state_dict().values(), strict=True
     ):

@@ -57,7 +57,7 @@ def _trained(config: Config, episodes: int = 20) -> InProcessLearner:
 def _updates(handle: InProcessLearner) -> tuple[list[dict[str, float]], dict[str, torch.Tensor]]:
     """K updates drawn from the buffer as ``advance`` draws them; the losses and the state."""
     learner, batch_size = handle.learner, handle.config.batch_size
-    losses = [learner.update(handle.buffer.sample(batch_size)) for _ in range(K)]
+    losses = [learner.update(handle.buffer.sample(batch_size), 0) for _ in range(K)]
     state = {f"net.{k}": v for k, v in learner.networks.state_dict().items()}
     state |= {f"target.{k}": v for k, v in learner.target.state_dict().items()}
     return losses, state

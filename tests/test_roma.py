@@ -209,9 +209,9 @@ def test_roma_learns_3m_above_random(tmp_path: Path) -> None:
 
 
 def test_a_roma_checkpoint_resumes_exactly(tmp_path: Path) -> None:
-    """ROMA's networks are in the state dict, and the learner's env-step clock (which w_D's
-    schedule reads) in the checkpoint: a restored learner, with the same global RNG state for
-    the role noise, gives the same losses and the same weights after one more update."""
+    """ROMA's networks are in the state dict: a restored learner, told the same env-step clock
+    (which w_D's schedule reads) and with the same global RNG state for the role noise, gives
+    the same losses and the same weights after one more update."""
     name = "toy/rendezvous"
     sets = {"batch_size": 8, "algo": "roma", "roma_dis_sigmoid": True}
     config = build_config(name, map_preset(name), sets=sets)
@@ -219,19 +219,17 @@ def test_a_roma_checkpoint_resumes_exactly(tmp_path: Path) -> None:
     torch.manual_seed(0)
     learner = Learner(env.spec, config)
     batch = collate(run_episodes(Actor(env, learner.networks, 5, seed=0), 8, epsilon=1.0))
-    learner.update(batch)
-    learner.role_fit_request(123_456)
-    learner.update(batch)
+    learner.update(batch, 0)
+    learner.update(batch, 123_456)
     assert any(k.startswith("roma.w.") for k in learner.networks.state_dict())
     write_checkpoint(tmp_path / "ckpt", learner.checkpoint())
     torch.manual_seed(1)
     fresh = Learner(env.spec, config)
     fresh.restore(read_checkpoint(tmp_path / "ckpt"))
-    assert fresh.env_steps == 123_456
     rng = torch.get_rng_state()
-    ours = learner.update(batch)
+    ours = learner.update(batch, 123_456)
     torch.set_rng_state(rng)
-    assert ours == fresh.update(batch)
+    assert ours == fresh.update(batch, 123_456)
     for a, b in zip(
         learner.networks.state_dict().values(), fresh.networks.state_dict().values(), strict=True
     ):

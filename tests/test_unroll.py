@@ -188,7 +188,7 @@ def test_learner_update_is_the_same_with_and_without_padding() -> None:
     for learner in (grouped, padded):
         learner.apply_role_fit([[0, 3, 6], [1, 4, 7], [2, 5, 8]], env_steps=0)
     b = synthetic_batch(spec, config, batch=6, t=20, seed=0, lengths=[3, 20, 8])
-    metrics = [learner.update(b) for learner in (grouped, padded)]
+    metrics = [learner.update(b, 0) for learner in (grouped, padded)]
     for key in ("td_loss", "role_td_loss", "grad_norm"):
         assert metrics[0][key] == pytest.approx(metrics[1][key], rel=1e-5)
     for p, q in zip(grouped.networks.parameters(), padded.networks.parameters(), strict=True):
@@ -217,7 +217,7 @@ def test_the_learner_runs_its_networks_through_the_unroll_it_is_given() -> None:
     config = Config(**map_preset(name), map=name).validate()
     spec = make_env(name, 1, seed=0).spec
     learner = Learner(spec, config, unroll=Counting())
-    learner.td_losses(synthetic_batch(spec, config, batch=2, t=6, seed=0))
+    learner.td_losses(synthetic_batch(spec, config, batch=2, t=6, seed=0), 0)
     # both encoders, online and target; Q of the taken, the online next and the target next
     assert sorted(calls) == ["action_values"] * 3 + ["encode"] * 4
 
@@ -257,7 +257,7 @@ def test_the_second_learner_thread_changes_no_number(algo: str, mixer: str) -> N
             b = synthetic_batch(spec, config, batch=6, t=20, seed=seed, lengths=[3, 20])
             if not config.uses_roles:
                 b.roles.zero_()  # one role: its whole action space
-            losses.append(learner.update(b))
+            losses.append(learner.update(b, 0))
         assert ("encoder_loss" in losses[0]) == config.uses_roles
         state = learner.networks.state_dict()
         if learner.action_encoder is not None:

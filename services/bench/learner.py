@@ -157,13 +157,13 @@ def bench_learner(
     b = synthetic_batch(spec, config, batch, t, seed=0, lengths=lengths)
     x_loss = _loss_difference([fused, padded, loop, two], b)
     with FlopCounterMode(display=False) as counter, OpCounter() as ops:
-        fused.update(b)
+        fused.update(b, 0)
     gflop = counter.get_total_flops() / 1e9
     on = fused.device
-    fused_ms = _time(lambda: fused.update(b), repeats, on)
-    padded_ms = _time(lambda: padded.update(b), repeats, on)
-    two_ms = _time(lambda: two.update(b), repeats, on)
-    loop_ms = _time(lambda: loop.update(b), max(1, repeats // 2), on)
+    fused_ms = _time(lambda: fused.update(b, 0), repeats, on)
+    padded_ms = _time(lambda: padded.update(b, 0), repeats, on)
+    two_ms = _time(lambda: two.update(b, 0), repeats, on)
+    loop_ms = _time(lambda: loop.update(b, 0), max(1, repeats // 2), on)
     peak = peak_gflops(on)
     achieved = gflop / (fused_ms / 1000)
     return {
@@ -197,5 +197,5 @@ def bench_learner(
 def _loss_difference(learners: list[Learner], b: Batch) -> float:
     """The largest |loss - first loss| on the same weights: the variants compute one update."""
     with torch.no_grad():
-        losses = [float(learner.td_losses(b)[0]) for learner in learners]
+        losses = [float(learner.td_losses(b, 0)[0]) for learner in learners]
     return max(abs(x - losses[0]) for x in losses)

@@ -63,11 +63,11 @@ def _time_ranks(
     update = group.update if group else learner.update
     try:
         with timed_all_reduce() as spent:
-            first = update(b)
+            first = update(b, 0)
             spent[0] = 0.0
             begin = time.perf_counter()
             for _ in range(repeats):
-                update(b)
+                update(b, 0)
             seconds = time.perf_counter() - begin
     finally:
         if group:
@@ -91,7 +91,7 @@ def bench_ranks(
     start = Learner(spec, config)
     phase_two(start, spec, config)
     initial = start.checkpoint()
-    reference = start.update(b)
+    reference = start.update(b, 0)
     rows = []
     for n in ranks:
         first, ms, reduce_ms = _time_ranks(n, spec, config, initial, b, repeats)

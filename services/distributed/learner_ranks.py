@@ -82,8 +82,8 @@ class LearnerRank:
         """What this rank holds: equal to rank 0's after every update."""
         return self.learner.checkpoint()
 
-    def update(self, share: Batch) -> None:
-        self.learner.update(share)
+    def update(self, share: Batch, env_steps: int) -> None:
+        self.learner.update(share, env_steps)
 
     def apply_role_fit(self, spaces: list[list[int]] | None, env_steps: int) -> None:
         self.learner.apply_role_fit(spaces, env_steps)
@@ -139,12 +139,12 @@ class RankGroup:
         own, *others = shard_indices(batch.lengths, self.world)
         return Dealt(shard(batch, own), [ray.put(shard(batch, i)) for i in others])
 
-    def update(self, batch: Batch | Dealt) -> dict[str, float]:
+    def update(self, batch: Batch | Dealt, env_steps: int) -> dict[str, float]:
         """One update of ``batch`` over all ranks; the whole batch's figures."""
         own, others = batch if isinstance(batch, Dealt) else self.deal(batch)
-        calls = [r.update.remote(ref) for r, ref in zip(self.ranks, others, strict=True)]
+        calls = [r.update.remote(ref, env_steps) for r, ref in zip(self.ranks, others, strict=True)]
         try:
-            result = self.learner.update(own)
+            result = self.learner.update(own, env_steps)
         except RuntimeError:  # the collective broke: say which rank took it down
             self._wait(calls, timeout=10.0)
             raise

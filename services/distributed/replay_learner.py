@@ -224,10 +224,10 @@ class ReplayLearner:
         start = time.perf_counter()
         with self._net_lock:
             if self.ranks:
-                result = self.ranks.update(batch)
+                result = self.ranks.update(batch, env_steps)
             else:
                 assert isinstance(batch, Batch)
-                result = learner.update(batch)
+                result = learner.update(batch, env_steps)
             request = learner.role_fit_request(env_steps)
             if request is None and learner.updates % cfg.publish_interval == 0:
                 self._offer(self._snapshot())
