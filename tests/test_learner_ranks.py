@@ -69,7 +69,7 @@ def test_two_ranks_compute_the_one_learner_update(ray_session: None) -> None:
             rank0.apply_role_fit(spaces, env_steps)
             group.apply_role_fit(spaces, env_steps)
 
-        together = _updates(rank0, group.update, fit)
+        together = _updates(rank0, lambda b, steps: group.update(group.deal(b), steps), fit)
         ranked = _params(rank0.checkpoint())
         mirrored = _params(ray.get(other.checkpoint.remote()))
     finally:

@@ -1,8 +1,8 @@
 """``rode bench learner --ranks 1,2``: ms per update with N data-parallel learner ranks.
 
-Every N runs the same updates of the same batch from the same weights: one ``Learner`` in
-this process for N = 1, else this process as rank 0 of a ``RankGroup`` with N - 1
-``LearnerRank`` actors on a local Ray. The first update's figures are compared with one
+Every N runs the same updates of the same batch from the same weights, this process as rank
+0 of a ``RankGroup`` with N - 1 ``LearnerRank`` actors on a local Ray (none, and no Ray, for
+N = 1). The first update's figures are compared with one
 learner's (``loss_abs_diff``: they are the same update), and rank 0's time in the gradient
 all-reduce is reported on its own; it includes waiting for the slowest rank's share.
 """
@@ -55,23 +55,20 @@ def _time_ranks(
     learner = Learner(spec, config)
     learner.restore(initial)
     others: list[Any] = []
-    group: RankGroup | None = None
     if n > 1:
         connect_ray(None)
         others = [ray.remote(LearnerRank).remote(config.to_dict(), r) for r in range(1, n)]
-        group = RankGroup(others, learner)
-    update = group.update if group else learner.update
+    group = RankGroup(others, learner)
     try:
         with timed_all_reduce() as spent:
-            first = update(b, 0)
+            first = group.update(group.deal(b), 0)
             spent[0] = 0.0
             begin = time.perf_counter()
             for _ in range(repeats):
-                update(b, 0)
+                group.update(group.deal(b), 0)
             seconds = time.perf_counter() - begin
     finally:
-        if group:
-            group.stop()
+        group.stop()
         for actor in others:
             ray.kill(actor)
     return first, seconds / repeats * 1000, spent[0] / repeats * 1000

@@ -101,18 +101,20 @@ class Dealt(NamedTuple):
 
 
 class RankGroup:
-    """Rank 0's side: the other ranks as one, for the ``ReplayLearner``."""
+    """Rank 0's side, for the ``ReplayLearner``: its learner and the other ranks as one. With
+    no other ranks it is the learner alone, and joins no process group."""
 
     def __init__(self, ranks: list[Any], learner: Learner) -> None:
         """Join the group with ``ranks`` (Ray handles of ``LearnerRank``) and make them copies
         of ``learner``."""
         self.ranks, self.learner = ranks, learner
         self.world = len(ranks) + 1
-        address = free_address()
-        joined = [r.join.remote(self.world, address) for r in ranks]
-        join_group(0, self.world, address, str(learner.device))
-        self._wait(joined, GROUP_TIMEOUT_S)
-        self.sync()
+        if ranks:
+            address = free_address()
+            joined = [r.join.remote(self.world, address) for r in ranks]
+            join_group(0, self.world, address, str(learner.device))
+            self._wait(joined, GROUP_TIMEOUT_S)
+            self.sync()
 
     def _wait(self, refs: list[ray.ObjectRef], timeout: float = GROUP_TIMEOUT_S) -> None:
         """Every call's answer; RankFailed naming the first rank that died or hangs."""
@@ -129,19 +131,22 @@ class RankGroup:
 
     def sync(self) -> None:
         """Make every rank's learner rank 0's (at the start and after a restore)."""
-        ckpt = ray.put(self.learner.checkpoint())
-        self._wait([r.restore.remote(ckpt) for r in self.ranks])
+        if self.ranks:
+            ckpt = ray.put(self.learner.checkpoint())
+            self._wait([r.restore.remote(ckpt) for r in self.ranks])
 
     def deal(self, batch: Batch) -> Dealt:
         """Cut ``batch`` into the ranks' shares and put the others' in the object store: the
         replay learner's prefetch thread does it while the current update runs, so copying
         the shares (6-21 ms on 3s5z) is off the update's path."""
+        if not self.ranks:
+            return Dealt(batch, [])
         own, *others = shard_indices(batch.lengths, self.world)
         return Dealt(shard(batch, own), [ray.put(shard(batch, i)) for i in others])
 
-    def update(self, batch: Batch | Dealt, env_steps: int) -> dict[str, float]:
-        """One update of ``batch`` over all ranks; the whole batch's figures."""
-        own, others = batch if isinstance(batch, Dealt) else self.deal(batch)
+    def update(self, dealt: Dealt, env_steps: int) -> dict[str, float]:
+        """One update of a dealt batch over all ranks; the whole batch's figures."""
+        own, others = dealt
         calls = [r.update.remote(ref, env_steps) for r, ref in zip(self.ranks, others, strict=True)]
         try:
             result = self.learner.update(own, env_steps)
@@ -152,6 +157,7 @@ class RankGroup:
         return result
 
     def apply_role_fit(self, spaces: list[list[int]] | None, env_steps: int) -> None:
+        """The other ranks follow the fit rank 0's learner took."""
         self._wait([r.apply_role_fit.remote(spaces, env_steps) for r in self.ranks])
 
     def stop(self) -> None:

@@ -32,7 +32,6 @@ from rode.checkpoint import Checkpoint
 from rode.config import Config, apply
 from rode.envs.registry import env_spec
 from rode.episode_buffer import (
-    Batch,
     Episode,
     EpisodeBuffer,
     replay_from_checkpoint,
@@ -69,7 +68,7 @@ class ReplayLearner:
         device = learner_device()
         clusterer = make_clusterer(clustering, clustering_token, clustering_ca)
         self.learner = Learner(self.spec, cfg, clusterer, device)
-        self.ranks = RankGroup(ranks, self.learner) if ranks else None
+        self.ranks = RankGroup(ranks or [], self.learner)
         self._pin = device == "cuda"  # page-locked batches copy to the GPU asynchronously
         self.buffer = EpisodeBuffer(cfg.buffer_size, cfg.seed, cfg.replay_float16)
         self.limiter = RateLimiter(cfg.samples_per_insert, cfg.batch_size, cfg.batch_size)
@@ -88,7 +87,7 @@ class ReplayLearner:
         self._net_lock = threading.Lock()  # the networks: updates vs. checkpoints
         self._stop = threading.Event()
         self._error: str | None = None
-        self._batches: queue.Queue[tuple[Batch | Dealt, int]] = queue.Queue(maxsize=1)
+        self._batches: queue.Queue[tuple[Dealt, int]] = queue.Queue(maxsize=1)
         self._outbox: queue.Queue[dict[str, torch.Tensor]] = queue.Queue(maxsize=1)
         self._threads = [
             threading.Thread(target=self._guarded(loop), daemon=True)
@@ -203,7 +202,7 @@ class ReplayLearner:
                 env_steps = self.env_steps
             if self._pin:
                 sampled = sampled.pin_memory()
-            batch = self.ranks.deal(sampled) if self.ranks else sampled
+            batch = self.ranks.deal(sampled)
             while not self._stop.is_set():
                 try:
                     self._batches.put((batch, env_steps), timeout=0.2)
@@ -219,15 +218,11 @@ class ReplayLearner:
                 continue
             self._update_once(batch, env_steps)
 
-    def _update_once(self, batch: Batch | Dealt, env_steps: int) -> None:
+    def _update_once(self, batch: Dealt, env_steps: int) -> None:
         cfg, learner = self.config, self.learner
         start = time.perf_counter()
         with self._net_lock:
-            if self.ranks:
-                result = self.ranks.update(batch, env_steps)
-            else:
-                assert isinstance(batch, Batch)
-                result = learner.update(batch, env_steps)
+            result = self.ranks.update(batch, env_steps)
             request = learner.role_fit_request(env_steps)
             if request is None and learner.updates % cfg.publish_interval == 0:
                 self._offer(self._snapshot())
@@ -239,8 +234,7 @@ class ReplayLearner:
             spaces = learner.fit_roles(request)
             with self._net_lock:
                 learner.apply_role_fit(spaces, env_steps)
-                if self.ranks:
-                    self.ranks.apply_role_fit(spaces, env_steps)
+                self.ranks.apply_role_fit(spaces, env_steps)
                 self._offer(self._snapshot())
         for key, value in result.items():
             self._losses.setdefault(key, []).append(value)
@@ -329,8 +323,7 @@ class ReplayLearner:
             state = ckpt.documents["replay_learner"]
             self.env_steps, self.episodes = state["env_steps"], state["episodes"]
             replay_from_checkpoint(ckpt, self.buffer, self.limiter, self.spec)
-            if self.ranks:
-                self.ranks.sync()
+            self.ranks.sync()
             self._publish(self._snapshot())  # before start(): the workers' first pull
 
     def action_repr(self) -> tuple[torch.Tensor, list[list[int]]]:
@@ -343,5 +336,4 @@ class ReplayLearner:
         for thread in self._threads:
             if thread.is_alive():
                 thread.join(timeout=30)
-        if self.ranks:
-            self.ranks.stop()
+        self.ranks.stop()
