@@ -17,7 +17,6 @@ import os
 import shutil
 import signal
 import sys
-import threading
 import time
 from collections import Counter
 from collections.abc import Iterator
@@ -35,7 +34,7 @@ from ray.tune.schedulers.trial_scheduler import TrialScheduler
 from services.sweep.report import write_report
 from services.sweep.spec import POINT, SpecError, SweepSpec, absolute, trial_points
 from services.sweep.storage import read_spec, run_dir_steps, write_spec
-from services.sweep.trial import train_trial
+from services.sweep.trial import call_after, train_trial
 
 KEEP_CHECKPOINTS = 2  # per trial: the newest ones; the final one is in the registry as well
 # Keeping few checkpoints makes Tune snapshot its state whenever a trial has saved that many,
@@ -101,13 +100,10 @@ def _time_budget(seconds: float | None) -> Iterator[None]:
         yield
         return
     previous = signal.signal(signal.SIGUSR1, signal.SIG_IGN)
-    timer = threading.Timer(seconds, os.kill, (os.getpid(), signal.SIGUSR1))
-    timer.daemon = True
-    timer.start()
     try:
-        yield
+        with call_after(seconds, lambda: os.kill(os.getpid(), signal.SIGUSR1)):
+            yield
     finally:
-        timer.cancel()
         signal.signal(signal.SIGUSR1, previous)
 
 

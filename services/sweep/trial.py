@@ -137,13 +137,13 @@ def _kept(run_dir: Path) -> Checkpoint | None:
 
 
 @contextmanager
-def _stop_at(deadline: float | None, request_stop: Callable[[], None]) -> Iterator[None]:
-    """At ``deadline`` (a time.time()) the loop stops at its next step with a checkpoint, as
-    ``rode train`` does on SIGTERM."""
-    if deadline is None:
+def call_after(seconds: float | None, call: Callable[[], object]) -> Iterator[None]:
+    """``call()`` on a timer thread after ``seconds`` (never if None) unless the block ends
+    first: the sweep's time budget and each trial's deadline."""
+    if seconds is None:
         yield
         return
-    timer = threading.Timer(max(0.0, deadline - time.time()), request_stop)
+    timer = threading.Timer(max(0.0, seconds), call)
     timer.daemon = True
     timer.start()
     try:
@@ -173,7 +173,9 @@ def _train(
     )
     if ckpt is not None:
         trainer.restore(ckpt)
-    with _stop_at(deadline, trainer.request_stop):
+    # At the deadline (a time.time()) the loop stops at its next step with a checkpoint, as
+    # ``rode train`` does on SIGTERM.
+    with call_after(None if deadline is None else deadline - time.time(), trainer.request_stop):
         trainer.run()
 
 
