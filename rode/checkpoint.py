@@ -22,7 +22,7 @@ from typing import Any
 
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save
+from safetensors.torch import load_file, save_file
 
 FORMAT = "rode-checkpoint/1"
 FORMAT_VERSION = 1  # bump when the blob layout changes; _manifest refuses newer ones
@@ -75,10 +75,14 @@ def write_checkpoint(path: str | Path, ckpt: Checkpoint, replace: bool = True) -
     )
     tmp.mkdir()
     try:
+        # save_file streams the tensors to disk (``save`` would hold two copies of a replay
+        # blob in memory) but makes its files 0600 whatever the umask: give them the mode
+        # the umask gives a file here, read off the directory mkdir just made.
+        file_mode = tmp.stat().st_mode & 0o666
         for name, tensors in ckpt.tensors.items():
-            # bytes, not save_file: save_file makes its files 0600 whatever the umask
-            data = save({k: v.detach().contiguous().cpu() for k, v in tensors.items()})
-            (tmp / f"{name}.safetensors").write_bytes(data)
+            blob = tmp / f"{name}.safetensors"
+            save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, blob)
+            blob.chmod(file_mode)
         for name, doc in ckpt.documents.items():
             (tmp / f"{name}.json").write_text(json.dumps(doc))
         blobs = {p.name: sha256_file(p) for p in sorted(tmp.iterdir())}
