@@ -9,17 +9,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from resume_checks import assert_resumes_exactly, learner_and_batch
 from short_runs import greedy_and_random, train_short
 from short_runs import metrics as _metrics
 
 from rode.actor import Actor, run_episodes
-from rode.checkpoint import read_checkpoint, write_checkpoint
-from rode.config import Config, ConfigError, build_config, map_preset
+from rode.config import Config, ConfigError, build_config
 from rode.envs.base import EnvSpec
 from rode.envs.registry import make_env
 from rode.episode_buffer import collate
 from rode.hsd import alpha_at, low_level_rewards, segment_frames
-from rode.learner import Learner, check_env_supports
+from rode.learner import check_env_supports
 from rode.local_trainer import LocalTrainer
 from rode.mixer import IndependentQ
 from rode.networks import RodeNetworks
@@ -151,23 +151,9 @@ def test_hsd_learns_3m_above_random(tmp_path: Path) -> None:
 def test_an_hsd_checkpoint_resumes_exactly(tmp_path: Path) -> None:
     """The decoder is in the state dict: a restored learner, told the same env-step clock
     (which alpha reads), gives the same losses and weights after one more update."""
-    name = "toy/rendezvous"
-    sets = {"batch_size": 8, "algo": "hsd", "hsd_intrinsic_start": 0}
-    config = build_config(name, map_preset(name), sets=sets)
-    env = make_env(name, 8, seed=0)
-    torch.manual_seed(0)
-    learner = Learner(env.spec, config)
-    batch = collate(run_episodes(Actor(env, learner.networks, 5, seed=0), 8, epsilon=1.0))
+    learner, batch = learner_and_batch({"algo": "hsd", "hsd_intrinsic_start": 0})
     first = learner.update(batch, 0)
     ours = learner.update(batch, 123_456)
     assert first["hsd_alpha"] == 1.0 > ours["hsd_alpha"]
     assert any(k.startswith("skill_decoder.lstm.") for k in learner.networks.state_dict())
-    write_checkpoint(tmp_path / "ckpt", learner.checkpoint())
-    torch.manual_seed(1)
-    fresh = Learner(env.spec, config)
-    fresh.restore(read_checkpoint(tmp_path / "ckpt"))
-    assert learner.update(batch, 123_456) == fresh.update(batch, 123_456)
-    for a, b in zip(
-        learner.networks.state_dict().values(), fresh.networks.state_dict().values(), strict=True
-    ):
-        assert torch.equal(a, b)
+    assert_resumes_exactly(learner, batch, 123_456, tmp_path / "ckpt")

@@ -13,16 +13,14 @@ from typing import cast
 import numpy as np
 import pytest
 import torch
+from resume_checks import assert_resumes_exactly, learner_and_batch
 from short_runs import greedy_and_random, train_short
 from torch import nn
 
-from rode.actor import Actor, run_episodes
-from rode.checkpoint import read_checkpoint, write_checkpoint
-from rode.config import ConfigError, build_config, map_preset
+from rode.config import ConfigError, build_config
 from rode.envs.base import EnvSpec
 from rode.envs.registry import make_env
-from rode.episode_buffer import collate
-from rode.learner import Learner, check_env_supports
+from rode.learner import check_env_supports
 from rode.qplex import Choices, QPLEXMixer, joint_choices
 
 N, UNIT, C = 3, 2, 4
@@ -233,23 +231,10 @@ def test_qplex_learns_3m_above_random(tmp_path: Path) -> None:
 def test_a_qplex_checkpoint_resumes_exactly(sets: dict[str, str], tmp_path: Path) -> None:
     """The mixers' parameters are in the networks' state dict: a restored learner gives the
     same losses and, after one more update on both, the same weights."""
-    name = "toy/rendezvous"
-    config = build_config(name, map_preset(name), sets={"batch_size": 8, **sets})
-    env = make_env(name, 8, seed=0)
-    torch.manual_seed(0)
-    learner = Learner(env.spec, config)
-    batch = collate(run_episodes(Actor(env, learner.networks, 5, seed=0), 8, epsilon=1.0))
+    learner, batch = learner_and_batch(sets)
     learner.update(batch, 0)
-    if config.uses_roles:
-        assert learner.maybe_fit_roles(config.clustering_start_steps)
+    if learner.config.uses_roles:
+        assert learner.maybe_fit_roles(learner.config.clustering_start_steps)
     learner.update(batch, 0)
     assert any(k.startswith("mixer.psi") for k in learner.networks.state_dict())
-    write_checkpoint(tmp_path / "ckpt", learner.checkpoint())
-    torch.manual_seed(1)
-    fresh = Learner(env.spec, config)
-    fresh.restore(read_checkpoint(tmp_path / "ckpt"))
-    assert learner.update(batch, 0) == fresh.update(batch, 0)
-    for a, b in zip(
-        learner.networks.state_dict().values(), fresh.networks.state_dict().values(), strict=True
-    ):
-        assert torch.equal(a, b)
+    assert_resumes_exactly(learner, batch, 0, tmp_path / "ckpt")

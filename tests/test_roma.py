@@ -10,16 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from resume_checks import assert_resumes_exactly, learner_and_batch
 from short_runs import greedy_and_random, train_short
 from short_runs import metrics as _metrics
 
 from rode.actor import Actor, TeamPolicy, run_episodes
-from rode.checkpoint import read_checkpoint, write_checkpoint
-from rode.config import Config, build_config, map_preset
+from rode.config import Config, build_config
 from rode.envs.base import EnvSpec
 from rode.envs.registry import make_env
 from rode.episode_buffer import collate
-from rode.learner import Learner
 from rode.local_trainer import LocalTrainer
 from rode.networks import RodeNetworks, one_hot_last_actions
 from rode.packing import unroll
@@ -212,25 +211,8 @@ def test_a_roma_checkpoint_resumes_exactly(tmp_path: Path) -> None:
     """ROMA's networks are in the state dict: a restored learner, told the same env-step clock
     (which w_D's schedule reads) and with the same global RNG state for the role noise, gives
     the same losses and the same weights after one more update."""
-    name = "toy/rendezvous"
-    sets = {"batch_size": 8, "algo": "roma", "roma_dis_sigmoid": True}
-    config = build_config(name, map_preset(name), sets=sets)
-    env = make_env(name, 8, seed=0)
-    torch.manual_seed(0)
-    learner = Learner(env.spec, config)
-    batch = collate(run_episodes(Actor(env, learner.networks, 5, seed=0), 8, epsilon=1.0))
+    learner, batch = learner_and_batch({"algo": "roma", "roma_dis_sigmoid": True})
     learner.update(batch, 0)
     learner.update(batch, 123_456)
     assert any(k.startswith("roma.w.") for k in learner.networks.state_dict())
-    write_checkpoint(tmp_path / "ckpt", learner.checkpoint())
-    torch.manual_seed(1)
-    fresh = Learner(env.spec, config)
-    fresh.restore(read_checkpoint(tmp_path / "ckpt"))
-    rng = torch.get_rng_state()
-    ours = learner.update(batch, 123_456)
-    torch.set_rng_state(rng)
-    assert ours == fresh.update(batch, 123_456)
-    for a, b in zip(
-        learner.networks.state_dict().values(), fresh.networks.state_dict().values(), strict=True
-    ):
-        assert torch.equal(a, b)
+    assert_resumes_exactly(learner, batch, 123_456, tmp_path / "ckpt")
