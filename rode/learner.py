@@ -22,6 +22,7 @@ one timed-out episode is not all padded to its length.
 from __future__ import annotations
 
 import copy
+from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
@@ -356,6 +357,15 @@ def check_env_supports(config: Config, spec: EnvSpec) -> None:
         )
 
 
+def rmsprop(params: Iterable[torch.nn.Parameter], lr: float, config: Config) -> torch.optim.RMSprop:
+    """The authors' optimiser. foreach: one batched step over all tensors (bitwise the same as
+    a loop over them; 1.45 -> 1.06 ms on 30 tensors, one thread), which torch picks by itself
+    on cuda only."""
+    return torch.optim.RMSprop(
+        params, lr=lr, alpha=config.rms_alpha, eps=config.rms_eps, foreach=True
+    )
+
+
 class Learner:
     """Runs the losses above as one update, and owns what they do not: the optimisers, the
     target networks (synced every ``target_update_interval`` updates and at every role fit) and
@@ -382,15 +392,7 @@ class Learner:
         for module in self.target.modules():  # cuDNN wants each GRU's weights in one chunk,
             if isinstance(module, torch.nn.RNNBase):  # which a deep copy does not keep
                 module.flatten_parameters()
-        # foreach: one batched step over all tensors (bitwise the same as a loop over them;
-        # 1.45 -> 1.06 ms on 30 tensors, one thread), which torch picks by itself on cuda only.
-        self.optimizer = torch.optim.RMSprop(
-            self.networks.parameters(),
-            lr=config.lr,
-            alpha=config.rms_alpha,
-            eps=config.rms_eps,
-            foreach=True,
-        )
+        self.optimizer = rmsprop(self.networks.parameters(), config.lr, config)
         # ROMA draws its roles from the global generator in both unrolls: in turn, so that
         # a seed gives one run.
         second = config.learner_unroll_threads > 1 and config.algo != Algo.ROMA
@@ -401,12 +403,8 @@ class Learner:
             self.action_encoder = ActionEncoder(
                 spec.n_agents, spec.n_actions, spec.obs_dim, config.action_repr_dim
             ).to(self.device)
-            self.encoder_optimizer = torch.optim.RMSprop(
-                self.action_encoder.parameters(),
-                lr=config.forward_model_lr,
-                alpha=config.rms_alpha,
-                eps=config.rms_eps,
-                foreach=True,
+            self.encoder_optimizer = rmsprop(
+                self.action_encoder.parameters(), config.forward_model_lr, config
             )
             self._publish_action_repr(self.action_encoder)
         self.updates = 0
