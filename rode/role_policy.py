@@ -1,7 +1,8 @@
 """Role policies (paper section 2.2): Q_i(tau, a_k) = z_tau . z_{a_k}, z_tau = W_j h_tau.
 
-Each role j is one linear layer; all K layers are stored as one [hidden, K*d] matrix. The
-learner evaluates only the head of the role stored for each step, never all of them.
+Each role j is one linear layer; all K layers are stored as one [hidden, K*d] matrix, applied
+in one matmul (K small ones would cost more), of which each step keeps the head of the role
+stored for it: the learner never re-selects roles.
 """
 
 from __future__ import annotations
