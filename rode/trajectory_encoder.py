@@ -1,11 +1,11 @@
 """Trajectory encoders: h_tau = GRU(ReLU(fc(o, a_prev, id))), paper Fig. 1 (b) and (c).
 
 Acting steps one timestep at a time with the GRUCell equations; learning unrolls the whole
-sequence with ``nn.GRU``. Both read the same parameters, so what the learner trains is exactly
-what the actors run. Sequences are time-major, nn.GRU's own layout: a contiguous [T, N, H]
-input lets it project every step's input in one matmul, where a batch-first one (a transposed
-view inside nn.GRU) took a batched matmul over T copies of the weights, and as many in the
-backward pass (a tenth of a T150 update).
+sequence, with one C++ op on the CPU (``rode.fused_gru``) and ``nn.GRU`` (cuDNN) on a GPU.
+All read the same ``nn.GRU`` parameters, so what the learner trains is exactly what the actors
+run. Sequences are time-major, nn.GRU's own layout: a contiguous [T, N, H] input lets every
+step's input be projected in one matmul, where a batch-first one took a batched matmul over
+T copies of the weights, and as many in the backward pass (a tenth of a T150 update).
 """
 
 from __future__ import annotations
@@ -13,6 +13,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from rode.fused_gru import gru_unroll
 
 
 class TrajectoryEncoder(nn.Module):
@@ -29,8 +31,7 @@ class TrajectoryEncoder(nn.Module):
 
     def unroll(self, x: torch.Tensor) -> torch.Tensor:
         """The whole sequence [T, N, input_dim] from a zero state, to [T, N, hidden]."""
-        out, _ = self.gru(F.relu(self.fc(x)))
-        return out
+        return gru_unroll(self.gru, F.relu(self.fc(x)))
 
 
 class FeedForwardEncoder(nn.Module):

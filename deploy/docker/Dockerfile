@@ -15,12 +15,14 @@ ARG UID=1000
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
+    TORCH_EXTENSIONS_DIR=/opt/rode/torch_extensions \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 
-# curl for healthchecks against the Ray dashboard and the metrics endpoints.
+# curl for healthchecks against the Ray dashboard and the metrics endpoints; g++ builds the
+# learner's fused GRU (rode/csrc) for the CPU it runs on.
 RUN apt-get update \
-    && apt-get install -y --no-install-recommends curl tini \
+    && apt-get install -y --no-install-recommends curl tini g++ \
     && rm -rf /var/lib/apt/lists/*
 
 # Torch first and from its own index, so the CPU build is what pyproject's pin resolves to and
@@ -35,11 +37,14 @@ RUN pip install . \
     # The gRPC stubs are generated on first import; do it now, as root, into site-packages,
     # because the non-root user below cannot write there at run time.
     && python -c "import services.clustering.proto as p; p.pb2, p.pb2_grpc" \
-    && rode --help > /dev/null
+    && rode --help > /dev/null \
+    # The fused GRU for this build machine's CPU, where the non-root user finds it (a CPU
+    # with other vector units builds its own there on first use).
+    && python -c "from rode.fused_gru import extension; assert extension() is not None"
 
 RUN useradd --create-home --uid "${UID}" --shell /usr/sbin/nologin rode \
     && mkdir -p /checkpoints /tmp/ray \
-    && chown rode:rode /checkpoints /tmp/ray
+    && chown -R rode:rode /checkpoints /tmp/ray /opt/rode/torch_extensions
 USER rode
 WORKDIR /home/rode
 

@@ -1,0 +1,154 @@
+// A GRU over a whole sequence from a zero state, forward and backward, for the learner's CPU
+// unrolls (rode/fused_gru.py). nn.GRU on the CPU runs about ten ATen operators per step and,
+// with autograd, records each of them; here a step is one matmul and one loop over the gates,
+// and the backward pass takes the weight gradient in one matmul over all steps. The equations
+// are nn.GRU's (gates ordered r, z, n; r applied to W_hn h + b_hn):
+//   r = sigmoid(x_r + W_hr h + b_hr),  z = sigmoid(x_z + W_hz h + b_hz)
+//   n = tanh(x_n + r * (W_hn h + b_hn)),  h' = n + z * (h - n)
+// where x = W_ih input + b_ih comes in precomputed for every step.
+#include <torch/extension.h>
+
+#include <bit>
+#include <cstdint>
+#include <vector>
+
+namespace {
+
+// exp(x) by range reduction to [-ln2/2, ln2/2] and a degree-6 polynomial, written so that the
+// compiler vectorises the gate loops (built with -fno-trapping-math -fno-math-errno; libm's
+// expf would need -ffast-math, which sets flush-to-zero for the whole process). Relative
+// error about 2e-7 over the float range.
+inline float exp_approx(float x) {
+  x = x < -87.0f ? -87.0f : (x > 88.0f ? 88.0f : x);
+  const float k = __builtin_floorf(x * 1.44269504088896341f + 0.5f);
+  const float r = (x - k * 0.693145751953125f) - k * 1.428606765330187045e-06f;
+  float p = 1.0f / 720.0f;
+  p = p * r + 1.0f / 120.0f;
+  p = p * r + 1.0f / 24.0f;
+  p = p * r + 1.0f / 6.0f;
+  p = p * r + 0.5f;
+  p = p * r + 1.0f;
+  p = p * r + 1.0f;
+  return p * std::bit_cast<float>((static_cast<int32_t>(k) + 127) << 23);
+}
+
+inline float sigmoid(float a) { return 1.0f / (1.0f + exp_approx(-a)); }
+
+inline float tanh_approx(float a) { return 1.0f - 2.0f / (1.0f + exp_approx(2.0f * a)); }
+
+// One row's gates: x (its 3H input projections), g (W_hh h + b_hh), h -> o; with Keep, the
+// row's r, z, n and W_hn h + b_hn to c for the backward pass.
+template <bool Keep>
+void gates(int64_t H, const float* __restrict__ x, const float* __restrict__ g,
+           const float* __restrict__ h, float* __restrict__ o, float* __restrict__ c) {
+  for (int64_t j = 0; j < H; ++j) {
+    const float r = sigmoid(x[j] + g[j]);
+    const float z = sigmoid(x[H + j] + g[H + j]);
+    const float hn = g[2 * H + j];
+    const float n = tanh_approx(x[2 * H + j] + r * hn);
+    o[j] = n + z * (h[j] - n);
+    if constexpr (Keep) {
+      c[j] = r;
+      c[H + j] = z;
+      c[2 * H + j] = n;
+      c[3 * H + j] = hn;
+    }
+  }
+}
+
+// One row back through its gates: from dL/dh' (the step's output gradient plus what later
+// steps sent back) to the gradients of x (dx), of W_hh h + b_hh (dg) and of h past the
+// gates (dd); hp is h_{t-1} (null at the first step: the zero state).
+void gates_backward(int64_t H, const float* __restrict__ go, const float* __restrict__ carry,
+                    const float* __restrict__ c, const float* __restrict__ hp,
+                    float* __restrict__ dx, float* __restrict__ dg, float* __restrict__ dd) {
+  for (int64_t j = 0; j < H; ++j) {
+    const float dh = go[j] + carry[j];
+    const float r = c[j], z = c[H + j], n = c[2 * H + j], hn = c[3 * H + j];
+    const float h = hp ? hp[j] : 0.0f;
+    const float da_n = dh * (1.0f - z) * (1.0f - n * n);
+    const float da_r = da_n * hn * r * (1.0f - r);
+    const float da_z = dh * (h - n) * z * (1.0f - z);
+    dx[j] = da_r;
+    dx[H + j] = da_z;
+    dx[2 * H + j] = da_n;
+    dg[j] = da_r;
+    dg[H + j] = da_z;
+    dg[2 * H + j] = da_n * r;
+    dd[j] = dh * z;
+  }
+}
+
+}  // namespace
+
+// xp [T, R, 3H] (W_ih input + b_ih), w_hh [3H, H], b_hh [3H]. Returns the outputs [T, R, H]
+// and, if ``keep`` (for the backward pass), the gates r, z, n and W_hn h + b_hn as [T, R, 4H].
+std::vector<torch::Tensor> gru_forward(const torch::Tensor& xp, const torch::Tensor& w_hh,
+                                       const torch::Tensor& b_hh, bool keep) {
+  TORCH_CHECK(xp.dim() == 3 && xp.is_contiguous() && xp.scalar_type() == torch::kFloat,
+              "xp: a contiguous float [T, R, 3H]");
+  const int64_t T = xp.size(0), R = xp.size(1), H = w_hh.size(1);
+  TORCH_CHECK(xp.size(2) == 3 * H && w_hh.size(0) == 3 * H, "xp and w_hh disagree on H");
+  auto out = torch::empty({T, R, H}, xp.options());
+  auto cache = torch::empty({keep ? T : 0, R, 4 * H}, xp.options());
+  auto gh = torch::empty({R, 3 * H}, xp.options());
+  auto h = torch::zeros({R, H}, xp.options());
+  const auto wt = w_hh.t();
+  for (int64_t t = 0; t < T; ++t) {
+    at::addmm_out(gh, b_hh, h, wt);
+    const float* x = xp.data_ptr<float>() + t * R * 3 * H;
+    const float* g = gh.data_ptr<float>();
+    const float* hp = h.data_ptr<float>();
+    float* o = out.data_ptr<float>() + t * R * H;
+    float* c = keep ? cache.data_ptr<float>() + t * R * 4 * H : nullptr;
+    for (int64_t i = 0; i < R; ++i) {
+      if (keep) {
+        gates<true>(H, x + i * 3 * H, g + i * 3 * H, hp + i * H, o + i * H, c + i * 4 * H);
+      } else {
+        gates<false>(H, x + i * 3 * H, g + i * 3 * H, hp + i * H, o + i * H, nullptr);
+      }
+    }
+    h = out[t];
+  }
+  return {out, cache};
+}
+
+// Back through the sequence: the gradients of xp [T, R, 3H], w_hh and b_hh from those of the
+// outputs [T, R, H] (``out`` and ``cache`` from gru_forward).
+std::vector<torch::Tensor> gru_backward(const torch::Tensor& grad_out, const torch::Tensor& out,
+                                        const torch::Tensor& cache, const torch::Tensor& w_hh) {
+  const int64_t T = out.size(0), R = out.size(1), H = out.size(2);
+  const auto go = grad_out.contiguous();
+  auto grad_xp = torch::empty({T, R, 3 * H}, out.options());
+  auto grad_gh = torch::empty({T, R, 3 * H}, out.options());  // d/d(W_hh h + b_hh), per step
+  auto direct = torch::empty({R, H}, out.options());           // dh' z: the path past the gates
+  auto carry = torch::zeros({R, H}, out.options());            // dL/dh_t from steps after t
+  for (int64_t t = T - 1; t >= 0; --t) {
+    const float* gt = go.data_ptr<float>() + t * R * H;
+    const float* ct = cache.data_ptr<float>() + t * R * 4 * H;
+    const float* hprev = t > 0 ? out.data_ptr<float>() + (t - 1) * R * H : nullptr;
+    const float* cr = carry.data_ptr<float>();
+    float* dx = grad_xp.data_ptr<float>() + t * R * 3 * H;
+    float* dg = grad_gh.data_ptr<float>() + t * R * 3 * H;
+    float* dd = direct.data_ptr<float>();
+    for (int64_t i = 0; i < R; ++i) {
+      gates_backward(H, gt + i * H, cr + i * H, ct + i * 4 * H, hprev ? hprev + i * H : nullptr,
+                     dx + i * 3 * H, dg + i * 3 * H, dd + i * H);
+    }
+    at::addmm_out(carry, direct, grad_gh[t], w_hh);
+  }
+  // dW_hh = sum_t dgh_t^T h_{t-1}: the first step's h_{t-1} is the zero state.
+  auto grad_w_hh = T > 1 ? grad_gh.slice(0, 1).reshape({-1, 3 * H}).t().mm(
+                               out.slice(0, 0, T - 1).reshape({-1, H}))
+                         : torch::zeros_like(w_hh);
+  auto grad_b_hh = grad_gh.reshape({-1, 3 * H}).sum(0);
+  return {grad_xp, grad_w_hh, grad_b_hh};
+}
+
+// Without the GIL, as torch's own ops run: the learner's second thread unrolls the target
+// networks while the first unrolls the online ones.
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  using release = pybind11::call_guard<pybind11::gil_scoped_release>;
+  m.def("forward", &gru_forward, "GRU over a sequence from a zero state", release());
+  m.def("backward", &gru_backward, "its backward pass", release());
+}
