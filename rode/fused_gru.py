@@ -1,8 +1,8 @@
 """The learner's GRU unroll on the CPU as one C++ op (``rode/csrc/gru.cpp``), forward and
 backward, instead of ``nn.GRU``'s ten recorded operators a step.
 
-Built on first use with torch's extension loader (about 20 s, then cached per machine and CPU
-capability); where it cannot be built (no C++ compiler) the unroll stays ``nn.GRU``'s, with
+Built on first use with torch's extension loader (about 20 s, then cached per checkout and
+CPU capability); where it cannot be built (no C++ compiler) the unroll stays ``nn.GRU``'s, with
 one warning. Off the CPU (cuDNN) it is always ``nn.GRU``. Same equations and parameters as
 ``nn.GRU``, so checkpoints and the actors' ``gru_cell`` steps are unchanged; the outputs agree
 to float rounding (``tests/test_fused_gru.py``).
@@ -11,6 +11,7 @@ to float rounding (``tests/test_fused_gru.py``).
 from __future__ import annotations
 
 import functools
+import hashlib
 import os
 import shutil
 import threading
@@ -38,15 +39,18 @@ def _extension() -> ModuleType | None:
 
         os.environ["PATH"] = os.pathsep.join([ninja.BIN_DIR, os.environ.get("PATH", "")])
 
-    # The gate loops are vectorised for the ISA this CPU has; the name keeps builds for
-    # different ISAs apart in a shared cache.
+    # The gate loops are vectorised for the ISA this CPU has. The name keeps builds for other
+    # ISAs and other checkouts apart in the shared cache: ninja rebuilds when the source's
+    # path in its command changes, so two checkouts in one cache would rebuild in turn.
     capability = torch.backends.cpu.get_cpu_capability()
     isa = ["-mavx2", "-mfma"] if capability in ("AVX2", "AVX512") else []
+    flags = ["-O3", "-fno-trapping-math", "-fno-math-errno", *isa]
+    key = hashlib.sha256(" ".join([str(SOURCE), *flags]).encode()).hexdigest()[:10]
     try:
         return load(
-            name=f"rode_gru_{capability.lower()}",
+            name=f"rode_gru_{capability.lower()}_{key}",
             sources=[str(SOURCE)],
-            extra_cflags=["-O3", "-fno-trapping-math", "-fno-math-errno", *isa],
+            extra_cflags=flags,
             verbose=False,
         )
     except (OSError, RuntimeError, ImportError) as exc:
