@@ -21,6 +21,7 @@ def test_bench_learner_reports_the_three_variants_on_one_loss(
     assert result["loss_abs_diff"] < 1e-5
     assert min(result["fused_ms"], result["padded_ms"], result["loop_ms"]) > 0
     assert result["device"] == "cpu" and result["aten_calls_per_update"] > 0
+    assert result["gru"] == "fused"  # the CPU op, which this machine builds
 
 
 def test_bench_learner_on_cuda_without_a_gpu_is_a_usage_error(

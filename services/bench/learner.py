@@ -32,6 +32,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from rode.config import Config, apply
 from rode.envs.base import EnvSpec
 from rode.episode_buffer import Batch
+from rode.fused_gru import extension
 from rode.learner import Learner
 from rode.networks import RodeNetworks
 from rode.packing import Packing, PaddedUnroll, SequenceEncoder
@@ -177,6 +178,7 @@ def bench_learner(
         "roles": config.max_roles,
         "threads": torch.get_num_threads(),
         "device": str(on),
+        "gru": "fused" if on.type == "cpu" and extension() is not None else "nn.GRU",
         "fused_ms": round(fused_ms, 2),
         "padded_ms": round(padded_ms, 2),
         "loop_ms": round(loop_ms, 2),
