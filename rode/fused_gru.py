@@ -70,7 +70,7 @@ class _FusedGRU(torch.autograd.Function):
     def forward(
         ctx: Any, xp: torch.Tensor, w_hh: torch.Tensor, b_hh: torch.Tensor, ext: Any
     ) -> torch.Tensor:
-        out, cache = ext.forward(xp.contiguous(), w_hh, b_hh, True)
+        out, cache = ext.forward(xp, w_hh, b_hh, True)
         ctx.ext = ext
         ctx.save_for_backward(out, cache, w_hh)
         return out

@@ -58,14 +58,14 @@ void gates(int64_t H, const float* __restrict__ x, const float* __restrict__ g,
 
 // One row back through its gates: from dL/dh' (the step's output gradient plus what later
 // steps sent back) to the gradients of x (dx), of W_hh h + b_hh (dg) and of h past the
-// gates (dd); hp is h_{t-1} (null at the first step: the zero state).
+// gates (dd); hp is h_{t-1}.
 void gates_backward(int64_t H, const float* __restrict__ go, const float* __restrict__ carry,
                     const float* __restrict__ c, const float* __restrict__ hp,
                     float* __restrict__ dx, float* __restrict__ dg, float* __restrict__ dd) {
   for (int64_t j = 0; j < H; ++j) {
     const float dh = go[j] + carry[j];
     const float r = c[j], z = c[H + j], n = c[2 * H + j], hn = c[3 * H + j];
-    const float h = hp ? hp[j] : 0.0f;
+    const float h = hp[j];
     const float da_n = dh * (1.0f - z) * (1.0f - n * n);
     const float da_r = da_n * hn * r * (1.0f - r);
     const float da_z = dh * (h - n) * z * (1.0f - z);
@@ -123,17 +123,20 @@ std::vector<torch::Tensor> gru_backward(const torch::Tensor& grad_out, const tor
   auto grad_gh = torch::empty({T, R, 3 * H}, out.options());  // d/d(W_hh h + b_hh), per step
   auto direct = torch::empty({R, H}, out.options());           // dh' z: the path past the gates
   auto carry = torch::zeros({R, H}, out.options());            // dL/dh_t from steps after t
+  // h_{t-1} of the first step is the zero state: a row of zeros, not a branch in the loop,
+  // which would keep the compiler from vectorising it.
+  const auto h0 = torch::zeros({R, H}, out.options());
   for (int64_t t = T - 1; t >= 0; --t) {
     const float* gt = go.data_ptr<float>() + t * R * H;
     const float* ct = cache.data_ptr<float>() + t * R * 4 * H;
-    const float* hprev = t > 0 ? out.data_ptr<float>() + (t - 1) * R * H : nullptr;
+    const float* hprev = t > 0 ? out.data_ptr<float>() + (t - 1) * R * H : h0.data_ptr<float>();
     const float* cr = carry.data_ptr<float>();
     float* dx = grad_xp.data_ptr<float>() + t * R * 3 * H;
     float* dg = grad_gh.data_ptr<float>() + t * R * 3 * H;
     float* dd = direct.data_ptr<float>();
     for (int64_t i = 0; i < R; ++i) {
-      gates_backward(H, gt + i * H, cr + i * H, ct + i * 4 * H, hprev ? hprev + i * H : nullptr,
-                     dx + i * 3 * H, dg + i * 3 * H, dd + i * H);
+      gates_backward(H, gt + i * H, cr + i * H, ct + i * 4 * H, hprev + i * H, dx + i * 3 * H,
+                     dg + i * 3 * H, dd + i * H);
     }
     at::addmm_out(carry, direct, grad_gh[t], w_hh);
   }
