@@ -14,6 +14,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from test_cli import _check_one_line, train_args
@@ -25,7 +26,7 @@ from rode.checkpoint import read_checkpoint
 from services.cli import main
 from services.distributed.driver import private_temp_dir
 from services.errors import RunFailed
-from services.registry import RegistryError, open_registry
+from services.registry import Registry, RegistryError, open_registry
 
 TOY = ("--map", "toy/rendezvous")
 # Role fits early and often, so a short toy run makes several.
@@ -157,7 +158,9 @@ def test_registry_down_mid_run_falls_back_and_comes_back(
     """Redis (without persistence) is killed after the first version and restarted once a
     checkpoint went to the fallback dir: training goes on throughout, the checkpoints in
     between are on local disk, the later ones in the (started over) registry again."""
-    monkeypatch.setattr(rode.training_loop, "SAVE_RETRY_S", 0.05)
+    # The refused checkpoint's four retries (15 x SAVE_RETRY_S) must end well before the
+    # next one is due (500 toy steps, about 0.5 s), or it is replaced by it as designed.
+    monkeypatch.setattr(rode.training_loop, "SAVE_RETRY_S", 0.005)
     registry = open_registry(own_redis.url, str(tmp_path / "blobs"))
     fallback = tmp_path / "run" / "fallback-checkpoints"
 
@@ -171,13 +174,26 @@ def test_registry_down_mid_run_falls_back_and_comes_back(
                 pass
             time.sleep(0.05)
 
-    def stop_then_restart() -> None:
-        wait_for(lambda: bool(registry.list("f")))
-        own_redis.stop()
+    # Redis stops inside the first save, once it has returned: a watcher polling for that
+    # version raced the run, which could save the next one before Redis went down.
+    first_save = threading.Event()
+    save = Registry.save
+
+    def save_then_stop(self: Registry, *args: Any, **kwargs: Any) -> int:
+        version = save(self, *args, **kwargs)
+        if not first_save.is_set():
+            own_redis.stop()
+            first_save.set()
+        return version
+
+    monkeypatch.setattr(Registry, "save", save_then_stop)
+
+    def restart() -> None:
+        first_save.wait(120)
         wait_for(lambda: fallback.is_dir() and any(p.name.isdigit() for p in fallback.iterdir()))
         own_redis.start()
 
-    watcher = threading.Thread(target=stop_then_restart, daemon=True)
+    watcher = threading.Thread(target=restart, daemon=True)
     watcher.start()
     argv = train_args(
         tmp_path, *TOY, "--steps", "4000", "--name", "f", "--set", "checkpoint_interval=500"
