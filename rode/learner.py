@@ -32,6 +32,7 @@ import torch.nn.functional as F
 
 from rode import data_parallel
 from rode.action_encoder import ActionEncoder
+from rode.allocator import keep_freed_memory
 from rode.checkpoint import Checkpoint, optimizer_from_blobs, optimizer_to_blobs
 from rode.config import (
     Algo,
@@ -385,6 +386,7 @@ class Learner:
     ) -> None:
         self.spec, self.config, self.device = spec, config, torch.device(device)
         check_env_supports(config, spec)
+        keep_freed_memory()  # each update's activations reuse the last one's memory
         self.clusterer = clusterer or LocalClusterer()
         self.unroll = unroll or PackedUnroll()
         self.networks = RodeNetworks(spec, config).to(self.device)
