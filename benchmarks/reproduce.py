@@ -31,6 +31,8 @@ Experiments (issue 7; paper sections 4.1-4.3 and appendix D), each spec's header
   authors     (issue 51) RODE with the released code's cluster rule and epsilon reset on four
               maps, 3 seeds, beside QMIX; on corridor also each choice alone (one seed)
   authors_transfer  the transfer run again with those choices, for zero-shot corridor_2x/3x
+  baselines   (issue 57) QPLEX, RODE+QPLEX, ROMA and HSD on three super-hard maps, 3 seeds,
+              beside RODE as its authors ran it, QMIX and VDN
 
 The grids of issue 7 ran before skirmish maps defaulted to the released code's choices: their
 RODE runs used the paper's rule without the reset (each run.json holds its config).
@@ -91,6 +93,7 @@ GRIDS = (
     "transfer",
     "authors",
     "authors_transfer",
+    "baselines",
 )
 # A run's identity is its run dir; these of its trial's values the Run has fields for.
 _OWN_FIELDS = (RUN_KEY, "map", "algo", "seed", "ablation", "steps")
