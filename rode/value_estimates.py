@@ -49,8 +49,13 @@ def value_estimates(
     q = networks.action_values(h, roles)
     q_taken = q.gather(-1, b.actions.unsqueeze(-1)).squeeze(-1)
     allowed = networks.allowed_actions(b.avail[:, :-1], roles)
+    # Padded steps allow no choice, and QPLEX's max over none would make them NaN.
+    padded = (b.filled == 0).unsqueeze(-1).expand_as(q_taken)
     q_tot = mix(  # [B, T]
-        networks.mixer, q_taken, b.state[:, :-1], lambda: joint_choices(q, b.actions, allowed)
+        networks.mixer,
+        q_taken,
+        b.state[:, :-1],
+        lambda: joint_choices(q, b.actions, allowed, drop=padded),
     )
     if isinstance(networks.mixer, IndependentQ):
         q_tot = q_tot.mean(-1)

@@ -7,7 +7,7 @@ import dataclasses
 import pytest
 import torch
 
-from rode.config import Config, map_preset
+from rode.config import Config, build_config, map_preset
 from rode.envs.registry import make_env
 from rode.evaluation import play
 from rode.networks import RodeNetworks
@@ -82,3 +82,19 @@ def test_episodes_cut_off_by_the_time_limit_are_left_out(played) -> None:
     assert got["value_episodes"] == 0 and got["overestimate"] is None
     some = value_estimates(networks, cut[:2] + episodes[2:], config.gamma)
     assert some["value_episodes"] == len(episodes) - 2
+
+
+def test_qplex_values_of_episodes_of_different_lengths_are_each_episodes_own() -> None:
+    """Padded together, each episode's steps give what they give alone (QPLEX's max over the
+    padded steps' empty choice sets once made the whole mean NaN)."""
+    config = build_config("3m", map_preset("3m"), sets={"algo": "qplex"})
+    torch.manual_seed(3)
+    networks = RodeNetworks(make_env("3m", 1, seed=0).spec, config)
+    ended = [e for e in play("3m", networks, config, 6, seed=1) if e.terminated]
+    assert len({len(e.reward) for e in ended}) > 1  # so the batch has padding
+    with torch.no_grad():
+        together = value_estimates(networks, ended, config.gamma)
+        alone = [value_estimates(networks, [e], config.gamma)["q_tot_mean"] for e in ended]
+    steps = [len(e.reward) for e in ended]
+    expected = sum(q * n for q, n in zip(alone, steps, strict=True)) / sum(steps)
+    assert together["q_tot_mean"] == pytest.approx(expected, abs=1e-5)
