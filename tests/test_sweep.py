@@ -97,7 +97,9 @@ def resumed(ray_session: None, tmp_path_factory: pytest.TempPathFactory) -> dict
     tmp_path = tmp_path_factory.mktemp("resumed")
     spec_path = tmp_path / "grid.yaml"
     keys = _spec(tmp_path, steps=BUDGET, grid=GRID, max_concurrent=1)
-    keys["base"] = {**TINY, "checkpoint_interval": 300}
+    # The kill comes at the second trial's second checkpoint, 300 of its 1,200 steps: the
+    # 900 left keep it from finishing before the kill lands (at 600, a fast toy run did).
+    keys["base"] = {**TINY, "checkpoint_interval": 150}
     spec_path.write_text(yaml.safe_dump(keys))
     sweep_dir = tmp_path / "sweeps" / "t"
     address = ["--ray-address", ray.get_runtime_context().gcs_address, "--quiet"]
