@@ -197,13 +197,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.theirs_only:
         print(json.dumps(time_theirs(args.rode_src, args.threads, args.repeats, args.as_built)))
         return 0
-    own = [sys.argv[0], "--rode-src", args.rode_src, "--theirs-only"]
-    theirs = [sys.executable, *own, "--threads", str(args.threads), "--repeats", str(args.repeats)]
+    theirs = [sys.executable, __file__, "--rode-src", args.rode_src, "--theirs-only"]
+    theirs += ["--threads", str(args.threads), "--repeats", str(args.repeats)]
+    theirs += ["--as-built"] if args.as_built else []
     ours = [sys.executable, "-m", "services.cli", "bench", "learner", "--T", str(T)]
     ours += ["--threads", str(args.threads), "--repeats", str(args.repeats)]
     rounds = []
     for _ in range(args.rounds):
-        a = _child(theirs + (["--as-built"] if args.as_built else []))
+        a = _child(theirs)
         b = _child(ours)
         rounds.append(
             {
