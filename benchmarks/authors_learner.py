@@ -18,7 +18,8 @@ Each round times theirs in one child process and then ours (``rode bench learner
 another, so neither one's allocator or thread settings reach the other, and the ratios come
 from the same minutes. ``--threads`` sets both sides' torch threads; ours also reports its
 update on two learner threads (``two_threads_ms``). Writes
-``results/distributed/authors_learner.json``.
+``results/distributed/authors_learner.json``, one entry per CPU (family and model): the ratio
+depends on the machine, so a run on another one adds to the file instead of replacing it.
 """
 
 from __future__ import annotations
@@ -178,6 +179,17 @@ def time_theirs(rode_src: str, threads: int, repeats: int, as_built: bool) -> di
     }
 
 
+def _cpu() -> str:
+    """The CPU as /proc/cpuinfo names it, with family and model: the model name alone is often
+    just the vendor's line ("AMD EPYC"), which spans Zen 3 and Zen 5."""
+    info = dict.fromkeys(("model name", "cpu family", "model"), "?")
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        key, _, value = (part.strip() for part in line.partition(":"))
+        if key in info and info[key] == "?":
+            info[key] = value
+    return f"{info['model name']} family {info['cpu family']} model {info['model']}"
+
+
 def _child(args: list[str]) -> dict[str, Any]:
     out = subprocess.run(args, check=True, capture_output=True, text=True, cwd=ROOT)
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -219,7 +231,9 @@ def main(argv: list[str] | None = None) -> int:
         )
         print(json.dumps(rounds[-1]), flush=True)
     result = {"command": " ".join(["python", *sys.argv]), "threads": args.threads, "rounds": rounds}
-    OUT.write_text(json.dumps(result, indent=1) + "\n")
+    by_cpu = json.loads(OUT.read_text())["by_cpu"] if OUT.is_file() else {}
+    by_cpu[_cpu()] = result
+    OUT.write_text(json.dumps({"by_cpu": by_cpu}, indent=1) + "\n")
     print(f"wrote {OUT}")
     return 0
 
