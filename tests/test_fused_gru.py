@@ -25,8 +25,25 @@ def _grads(gru: nn.GRU, x: torch.Tensor, w: torch.Tensor, unroll) -> list[torch.
     return [out.detach(), x.grad, *(p.grad.clone() for p in gru.parameters())]
 
 
+def test_steps_call_blas_directly_here() -> None:
+    """The x86 torch builds CI installs carry sgemm_; without it each step pays addmm's
+    dispatch (3m's update about 8% slower)."""
+    ext = extension()
+    assert ext is not None and ext.use_direct_blas(True)
+
+
+@pytest.fixture(params=["sgemm", "addmm"])
+def step_matmul(request: pytest.FixtureRequest):
+    """Both ways a step's matmul can run: straight through BLAS, or at::addmm."""
+    ext = extension()
+    assert ext is not None
+    ext.use_direct_blas(request.param == "sgemm")
+    yield request.param
+    ext.use_direct_blas(True)
+
+
 @pytest.mark.parametrize(("t", "n", "h"), [(1, 1, 4), (7, 5, 8), (60, 30, 64)])
-def test_outputs_and_gradients_are_nn_grus(t: int, n: int, h: int) -> None:
+def test_outputs_and_gradients_are_nn_grus(t: int, n: int, h: int, step_matmul: str) -> None:
     torch.manual_seed(t)
     gru = nn.GRU(h, h)
     x, w = torch.randn(t, n, h), torch.randn(t, n, h)

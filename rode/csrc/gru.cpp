@@ -8,11 +8,48 @@
 // where x = W_ih input + b_ih comes in precomputed for every step.
 #include <torch/extension.h>
 
+#include <algorithm>
 #include <bit>
 #include <cstdint>
 #include <vector>
 
+// The Fortran BLAS sgemm that torch's x86 builds carry (MKL's). A step's matmul is small (3m:
+// 12-84 rows x 64 x 192), so at::addmm_out's dispatch, its bias copy and the step's tensor
+// views cost about as much as the product; called directly they go. Weak, so that a torch
+// built without it (another BLAS, another platform) loads this file and takes the addmm path.
+extern "C" void sgemm_(const char* transa, const char* transb, const int* m, const int* n,
+                       const int* k, const float* alpha, const float* a, const int* lda,
+                       const float* b, const int* ldb, const float* beta, float* c,
+                       const int* ldc) __attribute__((weak));
+
 namespace {
+
+// Off only to test the addmm path on a torch that has sgemm_.
+bool direct_blas = true;
+
+// c [R, N] (row-major) = (bias rows, or what c holds when bias is null) + a [R, K] @ op(w),
+// op(w) = w^T for a w of [N, K] (transpose) or w itself for a w of [K, N].
+void matmul_acc(int64_t R, int64_t N, int64_t K, const float* a, const float* w, bool transpose,
+                const float* bias, float* c) {
+  if (bias != nullptr) {
+    for (int64_t i = 0; i < R; ++i) std::copy(bias, bias + N, c + i * N);
+  }
+  const int m = static_cast<int>(N), n = static_cast<int>(R), k = static_cast<int>(K);
+  const float one = 1.0f;
+  // Column-major, as BLAS reads it: c^T [N, R] += op(w)^T [N, K] @ a^T [K, R].
+  if (direct_blas && sgemm_ != nullptr) {
+    const int ldw = transpose ? k : m;
+    sgemm_(transpose ? "T" : "N", "N", &m, &n, &k, &one, w, &ldw, a, &k, &one, c, &m);
+    return;
+  }
+  auto opts = torch::TensorOptions().dtype(torch::kFloat);
+  auto cv = torch::from_blob(c, {R, N}, opts);
+  auto av = torch::from_blob(const_cast<float*>(a), {R, K}, opts);
+  auto wv = torch::from_blob(const_cast<float*>(w), transpose ? std::vector<int64_t>{N, K}
+                                                              : std::vector<int64_t>{K, N},
+                             opts);
+  cv.addmm_(av, transpose ? wv.t() : wv);
+}
 
 // exp(x) by range reduction to [-ln2/2, ln2/2] and a degree-6 polynomial, written so that the
 // compiler vectorises the gate loops (built with -fno-trapping-math -fno-math-errno; libm's
@@ -92,13 +129,13 @@ std::vector<torch::Tensor> gru_forward(const torch::Tensor& xp, const torch::Ten
   auto out = torch::empty({T, R, H}, xp.options());
   auto cache = torch::empty({keep ? T : 0, R, 4 * H}, xp.options());
   auto gh = torch::empty({R, 3 * H}, xp.options());
-  auto h = torch::zeros({R, H}, xp.options());
-  const auto wt = w_hh.t();
+  const auto h0 = torch::zeros({R, H}, xp.options());
+  const auto w = w_hh.contiguous(), b = b_hh.contiguous();
   for (int64_t t = 0; t < T; ++t) {
-    at::addmm_out(gh, b_hh, h, wt);
+    const float* hp = t > 0 ? out.data_ptr<float>() + (t - 1) * R * H : h0.data_ptr<float>();
+    float* g = gh.data_ptr<float>();
+    matmul_acc(R, 3 * H, H, hp, w.data_ptr<float>(), true, b.data_ptr<float>(), g);
     const float* x = xp.data_ptr<float>() + t * R * 3 * H;
-    const float* g = gh.data_ptr<float>();
-    const float* hp = h.data_ptr<float>();
     float* o = out.data_ptr<float>() + t * R * H;
     float* c = keep ? cache.data_ptr<float>() + t * R * 4 * H : nullptr;
     for (int64_t i = 0; i < R; ++i) {
@@ -108,7 +145,6 @@ std::vector<torch::Tensor> gru_forward(const torch::Tensor& xp, const torch::Ten
         gates<false>(H, x + i * 3 * H, g + i * 3 * H, hp + i * H, o + i * H, nullptr);
       }
     }
-    h = out[t];
   }
   return {out, cache};
 }
@@ -121,8 +157,11 @@ std::vector<torch::Tensor> gru_backward(const torch::Tensor& grad_out, const tor
   const auto go = grad_out.contiguous();
   auto grad_xp = torch::empty({T, R, 3 * H}, out.options());
   auto grad_gh = torch::empty({T, R, 3 * H}, out.options());  // d/d(W_hh h + b_hh), per step
-  auto direct = torch::empty({R, H}, out.options());           // dh' z: the path past the gates
-  auto carry = torch::zeros({R, H}, out.options());            // dL/dh_t from steps after t
+  // dL/dh_t from the steps after t, and dh' z (the path past the gates) that becomes the next
+  // carry once the step's matmul is added to it: two buffers that swap every step.
+  auto carry = torch::zeros({R, H}, out.options());
+  auto direct = torch::empty({R, H}, out.options());
+  const auto w = w_hh.contiguous();
   // h_{t-1} of the first step is the zero state: a row of zeros, not a branch in the loop,
   // which would keep the compiler from vectorising it.
   const auto h0 = torch::zeros({R, H}, out.options());
@@ -138,7 +177,8 @@ std::vector<torch::Tensor> gru_backward(const torch::Tensor& grad_out, const tor
       gates_backward(H, gt + i * H, cr + i * H, ct + i * 4 * H, hprev + i * H, dx + i * 3 * H,
                      dg + i * 3 * H, dd + i * H);
     }
-    at::addmm_out(carry, direct, grad_gh[t], w_hh);
+    matmul_acc(R, H, 3 * H, dg, w.data_ptr<float>(), false, nullptr, dd);
+    std::swap(carry, direct);
   }
   // dW_hh = sum_t dgh_t^T h_{t-1}: the first step's h_{t-1} is the zero state.
   auto grad_w_hh = T > 1 ? grad_gh.slice(0, 1).reshape({-1, 3 * H}).t().mm(
@@ -154,4 +194,11 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   using release = pybind11::call_guard<pybind11::gil_scoped_release>;
   m.def("forward", &gru_forward, "GRU over a sequence from a zero state", release());
   m.def("backward", &gru_backward, "its backward pass", release());
+  m.def(
+      "use_direct_blas",
+      [](bool on) {
+        direct_blas = on;
+        return direct_blas && sgemm_ != nullptr;
+      },
+      "step matmuls through sgemm_ where torch has it (the default); returns whether they are");
 }
