@@ -20,7 +20,8 @@ import os
 import signal
 import sys
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -161,6 +162,36 @@ def _clustering_address(
     return spec, None
 
 
+def _start_clustering_and_ray(
+    args: argparse.Namespace, token: str | None
+) -> tuple[str | None, ClusteringServer | None]:
+    """``_clustering_address``, then Ray unless ``--local``; the embedded server starts on a
+    thread while Ray does, since both mostly wait on processes they spawn (on a 2-core Zen 3
+    its fit worker took 2.8 s and ``ray.init`` 9.7 s one after the other). A service address
+    is checked first, so a bad one is refused before Ray starts."""
+    if args.local or args.clustering != "embedded":
+        clustering = _clustering_address(args.clustering, token, args.clustering_ca)
+        if not args.local:
+            _connect_ray(args)
+        return clustering
+    with ThreadPoolExecutor(1) as pool:
+        embedded = pool.submit(_clustering_address, args.clustering, token, args.clustering_ca)
+        try:
+            _connect_ray(args)
+        except BaseException:
+            with suppress(Exception):
+                if (server := embedded.result()[1]) is not None:
+                    server.stop()
+            raise
+        return embedded.result()
+
+
+def _connect_ray(args: argparse.Namespace) -> None:
+    from services.distributed.driver import connect_ray
+
+    connect_ray(args.ray_address, args.metrics_export_port)
+
+
 def _check_run_dir(run_dir: Path) -> None:
     """UsageError unless ``run_dir`` is (or can be made) a writable directory."""
     try:
@@ -223,7 +254,7 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"{moved} rows logged after the checkpoint moved to *.discarded.jsonl", file=sys.stderr
         )
-    address, server = _clustering_address(args.clustering, token, args.clustering_ca)
+    address, server = _start_clustering_and_ray(args, token)
     try:
         trainer: TrainingLoop
         if args.local:
@@ -297,18 +328,13 @@ def _distributed(
     clustering: tuple[str | None, str | None],
     save: Callable[[Checkpoint], str],
 ) -> DistributedTrainer:
-    from services.distributed.driver import (
-        DistributedOptions,
-        DistributedTrainer,
-        connect_ray,
-        default_actors,
-    )
+    from services.distributed.driver import DistributedOptions, DistributedTrainer, default_actors
 
     # isort: split
     import ray  # after services.distributed, which sets RAY_AUTH_MODE for ray's import
 
-    connect_ray(args.ray_address, args.metrics_export_port)
-    # A GPU for each learner rank, or none: NCCL wants one device per rank.
+    # Ray is up (``_start_clustering_and_ray``). A GPU for each learner rank, or none: NCCL
+    # wants one device per rank.
     gpus = 1.0 if ray.cluster_resources().get("GPU", 0) >= config.learner_ranks else 0.0
     address, token = clustering
     options = DistributedOptions(
