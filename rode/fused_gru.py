@@ -16,6 +16,8 @@ import os
 import shutil
 import threading
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -28,6 +30,7 @@ SOURCE = Path(__file__).parent / "csrc" / "gru.cpp"
 
 
 _BUILD = threading.Lock()  # the learner's two threads reach their first unroll together
+_OFF = threading.Event()
 
 
 @functools.cache
@@ -65,6 +68,18 @@ def extension() -> ModuleType | None:
         return _extension()
 
 
+@contextmanager
+def disabled() -> Iterator[None]:
+    """``nn.GRU`` in place of the op while active, in every thread: torch's FLOP counter sees
+    ``nn.GRU``'s matmuls but not the op's BLAS calls, so the benchmark counts an update's
+    FLOPs this way."""
+    _OFF.set()
+    try:
+        yield
+    finally:
+        _OFF.clear()
+
+
 class _FusedGRU(torch.autograd.Function):
     @staticmethod
     def forward(
@@ -85,7 +100,8 @@ class _FusedGRU(torch.autograd.Function):
 
 def gru_unroll(gru: nn.GRU, x: torch.Tensor) -> torch.Tensor:
     """``gru(x)[0]`` for a time-major [T, N, H] input from a zero state."""
-    ext = extension() if x.device.type == "cpu" and x.dtype == torch.float32 else None
+    cpu_float = x.device.type == "cpu" and x.dtype == torch.float32
+    ext = extension() if cpu_float and not _OFF.is_set() else None
     if ext is None or gru.num_layers != 1 or gru.bidirectional or not gru.bias:
         return gru(x)[0]
     w_ih, w_hh, b_ih, b_hh = gru.all_weights[0]

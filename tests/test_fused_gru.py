@@ -85,3 +85,25 @@ def test_other_dtypes_and_a_missing_build_use_nn_gru(monkeypatch: pytest.MonkeyP
         assert torch.equal(gru_unroll(gru, x), gru(x)[0])
     finally:
         fused_gru._extension.cache_clear()
+
+
+def test_disabled_runs_nn_gru_whose_matmuls_the_flop_counter_sees() -> None:
+    """The learner benchmark counts an update's FLOPs inside ``disabled()``: the op's own BLAS
+    calls are invisible to torch's counter, so counted outside it T150 lost 5.7 GFLOP."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    torch.manual_seed(0)
+    t, n, i, h = 6, 4, 8, 16
+    gru, x = nn.GRU(i, h), torch.randn(t, n, i)
+
+    def counted() -> int:
+        with FlopCounterMode(display=False) as counter:
+            gru_unroll(gru, x)
+        return counter.get_total_flops()
+
+    hidden_matmuls = 2 * t * n * h * 3 * h
+    fused = counted()
+    with fused_gru.disabled():
+        plain = counted()
+    assert plain >= fused + hidden_matmuls
+    assert counted() == fused  # the op again once the block ends

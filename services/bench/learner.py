@@ -11,6 +11,8 @@ in the output) and the timing ratios are like-for-like figures.
 
 On a small map an update is overhead more than arithmetic, so the output also counts the
 operator (aten) calls of one fused update, forward, backward and optimiser step together.
+Its FLOPs are counted with the C++ GRU switched off (``fused_gru.disabled``): torch's
+counter does not see the op's own BLAS calls (it missed 5.7 of T150's 24.9 GFLOP).
 The fused update is timed on one learner thread (``learner_unroll_threads`` 1) like the
 others, and once more on two (``two_threads_ms``: the target unroll and the role level's
 backward pass on the second), which needs a second core. ``device`` cuda times the
@@ -29,10 +31,10 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
+from rode import fused_gru
 from rode.config import Config, apply
 from rode.envs.base import EnvSpec
 from rode.episode_buffer import Batch
-from rode.fused_gru import extension
 from rode.learner import Learner
 from rode.networks import RodeNetworks
 from rode.packing import Packing, PaddedUnroll, SequenceEncoder
@@ -157,7 +159,9 @@ def bench_learner(
         phase_two(learner, spec, config)
     b = synthetic_batch(spec, config, batch, t, seed=0, lengths=lengths)
     x_loss = _loss_difference([fused, padded, loop, two], b)
-    with FlopCounterMode(display=False) as counter, OpCounter() as ops:
+    with fused_gru.disabled(), FlopCounterMode(display=False) as counter:
+        fused.update(b, 0)
+    with OpCounter() as ops:
         fused.update(b, 0)
     gflop = counter.get_total_flops() / 1e9
     on = fused.device
@@ -178,7 +182,7 @@ def bench_learner(
         "roles": config.max_roles,
         "threads": torch.get_num_threads(),
         "device": str(on),
-        "gru": "fused" if on.type == "cpu" and extension() is not None else "nn.GRU",
+        "gru": "fused" if on.type == "cpu" and fused_gru.extension() is not None else "nn.GRU",
         "fused_ms": round(fused_ms, 2),
         "padded_ms": round(padded_ms, 2),
         "loop_ms": round(loop_ms, 2),
