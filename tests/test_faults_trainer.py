@@ -1,6 +1,7 @@
 """The trainer under faults (issue 53): bad CLI input is one line and exit 2 before any training;
 a token-protected clustering service in its own process; a registry (a real ``redis-server``)
-stopped mid-run; a resume that does not save at once; a local Ray's private session root. The
+stopped mid-run; a resume that does not save at once; a local Ray's private session root; Ray
+failing to start, which stops the embedded clustering server started beside it. The
 bad inputs are one table: a row is a fault.
 """
 
@@ -144,6 +145,32 @@ def test_a_run_whose_every_fit_fails_exits_1(
     err = capsys.readouterr().err.strip().splitlines()
     assert sum("role fit failed, the first UNAVAILABLE" in line for line in err) == 1
     assert "every role fit failed (UNAVAILABLE x" in err[-1]
+
+
+def test_ray_failing_to_start_stops_the_embedded_clustering_server(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The embedded server starts on a thread while Ray starts; when Ray fails the server is
+    stopped (its fit worker with it) and the run ends on Ray's one line."""
+    import services.commands.train as train
+
+    real, started = train._clustering_address, []
+
+    def recorded(*args: Any) -> Any:
+        address, server = real(*args)
+        started.append(server)
+        return address, server
+
+    def no_ray(_: Any) -> None:
+        raise RunFailed("Ray did not start: no room on this node")
+
+    monkeypatch.setattr(train, "_clustering_address", recorded)
+    monkeypatch.setattr(train, "_connect_ray", no_ray)
+    argv = ["train", "--run-dir", str(tmp_path / "run"), "--registry", f"file://{tmp_path}/reg"]
+    assert main([*argv, "--clustering", "embedded", "--quiet", *TOY, "--steps", "1000"]) == 1
+    assert "Ray did not start: no room on this node" in capsys.readouterr().err
+    (server,) = started
+    assert server is not None and server._stopped.is_set()
 
 
 # -- the registry stopped mid-run --------------------------------------------------------------
