@@ -4,6 +4,8 @@ and nn.GRU's own result wherever the fused op does not apply."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import pytest
 import torch
 from torch import nn
@@ -33,7 +35,7 @@ def test_steps_call_blas_directly_here() -> None:
 
 
 @pytest.fixture(params=["sgemm", "addmm"])
-def step_matmul(request: pytest.FixtureRequest):
+def step_matmul(request: pytest.FixtureRequest) -> Iterator[str]:
     """Both ways a step's matmul can run: straight through BLAS, or at::addmm."""
     ext = extension()
     assert ext is not None
