@@ -1,8 +1,9 @@
 """The trainer under faults (issue 53): bad CLI input is one line and exit 2 before any training;
 a token-protected clustering service in its own process; a registry (a real ``redis-server``)
 stopped mid-run; a resume that does not save at once; a local Ray's private session root; Ray
-failing to start, which stops the embedded clustering server started beside it. The
-bad inputs are one table: a row is a fault.
+failing to start, which stops the embedded clustering server started beside it; a local Ray
+that times out starting, which is started once more. The bad inputs are one table: a row is a
+fault.
 """
 
 from __future__ import annotations
@@ -272,3 +273,63 @@ def test_a_local_rays_session_dirs_sit_in_a_private_root(
     root.symlink_to(tmp_path / "theirs")  # planted by someone else: refused, not followed
     with pytest.raises(RunFailed, match="RAY_TMPDIR"):
         private_temp_dir()
+
+
+# -- a local Ray that does not start -----------------------------------------------------------
+
+
+def _local_ray(monkeypatch: pytest.MonkeyPatch, init: Callable[..., None]) -> list[str]:
+    """``connect_ray`` starting a local Ray with ``init`` for ``ray.init``; the calls made."""
+    from services.distributed import driver
+
+    calls: list[str] = []
+
+    def record_init(**kwargs: Any) -> None:
+        calls.append("init")
+        init(calls.count("init"))
+
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setenv(driver.LOOPBACK_ENV, "0")
+    monkeypatch.setenv("RAY_TMPDIR", tempfile.gettempdir())
+    monkeypatch.setattr(driver.ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(driver.ray, "init", record_init)
+    monkeypatch.setattr(driver.ray, "shutdown", lambda: calls.append("shutdown"))
+    return calls
+
+
+@pytest.mark.parametrize("failures", [1, 2])
+def test_a_local_ray_that_times_out_starting_is_started_once_more(
+    failures: int, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from services.distributed.driver import RAY_START_ATTEMPTS, connect_ray
+
+    def init(attempt: int) -> None:
+        if attempt <= failures:
+            raise Exception(  # Ray's own words, a bare Exception
+                "The current node timed out during startup. This could happen because some "
+                "of the raylet failed to startup or the GCS has become overloaded."
+            )
+
+    calls = _local_ray(monkeypatch, init)
+    if failures < RAY_START_ATTEMPTS:
+        connect_ray(None)
+        assert calls == ["init", "shutdown", "init"]
+        assert "starting another" in capsys.readouterr().err
+    else:
+        with pytest.raises(RunFailed, match="did not start in 2 tries: The current node") as exc:
+            connect_ray(None)
+        assert "\n" not in str(exc.value) and calls == ["init", "shutdown"] * 2
+
+
+def test_a_local_ray_failing_otherwise_is_not_started_again(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from services.distributed.driver import connect_ray
+
+    def init(attempt: int) -> None:
+        raise ValueError("num_cpus must be positive")
+
+    calls = _local_ray(monkeypatch, init)
+    with pytest.raises(ValueError, match="num_cpus"):
+        connect_ray(None)
+    assert calls == ["init"]

@@ -39,6 +39,11 @@ LEARNER_TIMEOUT_S = 60.0  # a learner that takes longer to answer a call is take
 # it to import torch: over 60 s on a 2-core machine with two busy processes beside it.
 LEARNER_START_TIMEOUT_S = 300.0
 LOOPBACK_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"  # "1": a local Ray on every interface
+# A local Ray whose raylet does not register in 30 s raises a bare Exception with this text.
+# It happened in 2 of 16 back-to-back `make run`s beside a paused sweep (no raylet log at
+# all); a second start went through each time it was tried.
+RAY_START_TIMEOUT = "timed out during startup"
+RAY_START_ATTEMPTS = 2
 
 
 @dataclass
@@ -71,7 +76,22 @@ def connect_ray(address: str | None, metrics_export_port: int | None = None) -> 
         ray_constants.ENABLE_RAY_CLUSTER = False
     if "RAY_TMPDIR" not in os.environ:
         kwargs["_temp_dir"] = str(private_temp_dir())
-    ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False, **kwargs)
+    for attempt in range(1, RAY_START_ATTEMPTS + 1):
+        try:
+            ray.init(
+                num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False, **kwargs
+            )
+            return
+        except Exception as exc:
+            if RAY_START_TIMEOUT not in str(exc):
+                raise
+            # The failed node's processes are Ray's to end: it stops them when this one exits.
+            ray.shutdown()
+            if attempt == RAY_START_ATTEMPTS:
+                raise RunFailed(
+                    f"a local Ray did not start in {RAY_START_ATTEMPTS} tries: {exc}"
+                ) from None
+            print(f"a local Ray did not start ({exc}); starting another", file=sys.stderr)
 
 
 def private_temp_dir() -> Path:
