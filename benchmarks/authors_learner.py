@@ -34,6 +34,8 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
+from results_io import cpu_name
+
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "benchmarks" / "results" / "distributed" / "authors_learner.json"
 AGENTS, ACTIONS, OBS, STATE, BATCH, T, ROLES, INTERVAL = 8, 14, 128, 216, 32, 150, 5, 5
@@ -179,17 +181,6 @@ def time_theirs(rode_src: str, threads: int, repeats: int, as_built: bool) -> di
     }
 
 
-def _cpu() -> str:
-    """The CPU as /proc/cpuinfo names it, with family and model: the model name alone is often
-    just the vendor's line ("AMD EPYC"), which spans Zen 3 and Zen 5."""
-    info = dict.fromkeys(("model name", "cpu family", "model"), "?")
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        key, _, value = (part.strip() for part in line.partition(":"))
-        if key in info and info[key] == "?":
-            info[key] = value
-    return f"{info['model name']} family {info['cpu family']} model {info['model']}"
-
-
 def _child(args: list[str]) -> dict[str, Any]:
     out = subprocess.run(args, check=True, capture_output=True, text=True, cwd=ROOT)
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -232,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(rounds[-1]), flush=True)
     result = {"command": " ".join(["python", *sys.argv]), "threads": args.threads, "rounds": rounds}
     by_cpu = json.loads(OUT.read_text())["by_cpu"] if OUT.is_file() else {}
-    by_cpu[_cpu()] = result
+    by_cpu[cpu_name()] = result
     OUT.write_text(json.dumps({"by_cpu": by_cpu}, indent=1) + "\n")
     print(f"wrote {OUT}")
     return 0

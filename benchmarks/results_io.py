@@ -14,3 +14,14 @@ def save_result(result: dict[str, Any], out: str | Path, plot: Callable[[Path], 
     out.write_text(json.dumps(result, indent=1))
     plot(out.with_suffix(".png"))
     print(json.dumps(result))
+
+
+def cpu_name() -> str:
+    """The CPU as /proc/cpuinfo names it, with family and model: the model name alone is often
+    just the vendor's line ("AMD EPYC"), which spans Zen 3 and Zen 5."""
+    info = dict.fromkeys(("model name", "cpu family", "model"), "?")
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        key, _, value = (part.strip() for part in line.partition(":"))
+        if key in info and info[key] == "?":
+            info[key] = value
+    return f"{info['model name']} family {info['cpu family']} model {info['model']}"

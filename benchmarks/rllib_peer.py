@@ -1,7 +1,7 @@
 """RLlib's PPO on skirmish beside our QMIX and RODE: a baseline from a library we did not write.
 
-    .venv/bin/python benchmarks/rllib_peer.py                       # 3 maps x 1M steps: hours
-    .venv/bin/python benchmarks/rllib_peer.py --steps 20000 --maps 3m
+    .venv/bin/python benchmarks/rllib_peer.py --hours 2    # 3 maps x 1M steps, 2 h at a time
+    .venv/bin/python benchmarks/rllib_peer.py --steps 20000 --maps 3m --run-root /tmp/peer
 
 RLlib's new API stack trains one PPO policy shared by every agent, on
 ``rode.envs.rllib.SkirmishMultiAgentEnv`` with the one-hot agent id appended to each
@@ -11,8 +11,13 @@ Games"). Every map gets the env-step budget of our runs (``--steps``, 1M as in
 ``benchmarks/reproduce.py``'s grids), and the greedy win rate on ``--eval-episodes`` test
 battles (argmax of the masked logits, ``battle_won`` from the env's infos; our runs' 32) is
 measured once training passes 20%, 50% and 100% of it: 200K, 500K and 1M at the default.
-Env steps/s count training only (sampling and learning, not the evaluations), all maps and
-seeds run in one sitting, and each run's 1-minute load average is written beside it.
+Env steps/s count training only (sampling and learning, not the evaluations).
+
+A run lives in ``benchmarks/queue/rllib_peer/ppo-<map>-s<seed>/`` (``--run-root``), checkpointed
+after every iteration, so ``--hours H`` stops the whole job after H hours and the same command
+continues it, on this machine or another; a run continued with other settings is refused
+(exit 2). Each sitting is recorded with its CPU, 1-minute load average and env steps/s:
+compare speeds within one sitting on one machine, not across them.
 
 Defaults are MAPPO's SMAC settings, each an argument: lr 5e-4, gamma 0.99, GAE lambda 0.95,
 clip 0.2, entropy 0.01, gradient clip 10, 3,200 env steps per update (MAPPO's 8 rollout
@@ -42,7 +47,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
+import shutil
 import statistics
 import sys
 import time
@@ -56,7 +61,7 @@ import numpy as np
 import ray
 import torch
 from reproduce import QUEUE, _wall_seconds
-from results_io import save_result
+from results_io import cpu_name, save_result
 
 from rode.envs.rllib import SkirmishMultiAgentEnv, register_skirmish_envs
 from rode.envs.skirmish import get_map
@@ -68,6 +73,8 @@ FRACTIONS = (0.2, 0.5, 1.0)  # of --steps: 200K, 500K, 1M at the default
 OUR_GRIDS = ("benchmark", "easy")  # reproduce.py's plain QMIX / RODE runs
 OUR_ALGOS = ("qmix", "rode")
 POLICY = "shared"
+RUNS = QUEUE / "rllib_peer"
+PROGRESS_S = 60.0  # a progress line at most this often
 
 
 def mappo_epochs(map_name: str) -> int:
@@ -142,47 +149,126 @@ def greedy_test(module: Any, map_name: str, episodes: int, seed: int) -> dict[st
     return {"win_rate": wins / episodes, "return_mean": round(float(np.mean(returns)), 3)}
 
 
-def train_one(args: argparse.Namespace, map_name: str, seed: int) -> dict[str, Any]:
-    """One PPO run to ``args.steps`` env steps, tested greedily at each milestone."""
+class OtherSettings(Exception):
+    """A run dir continued with settings other than its own."""
+
+
+def run_dir(root: Path, map_name: str, seed: int) -> Path:
+    return root / f"ppo-{map_name}-s{seed}"
+
+
+def train_one(
+    args: argparse.Namespace, map_name: str, seed: int, deadline: float
+) -> dict[str, Any] | None:
+    """One PPO run to ``args.steps`` env steps, tested greedily at each milestone, continued
+    from its run dir; None when ``deadline`` (perf_counter) comes first, after a checkpoint.
+
+    A run's ``resume/`` is RLlib's checkpoint (module, optimizer, connectors, counters) with
+    ``progress.json`` inside it, so the two are always from the same iteration; a resumed run
+    is not bit-for-bit an unbroken one (the envs' random streams start again)."""
+    out = run_dir(Path(args.run_root), map_name, seed)
+    settings, resume, done = _settings(args), out / "resume", out / "result.json"
+    progress: dict[str, Any] = {"eval_s": 0.0, "curve": [], "at": {}, "settings": settings}
+    if done.exists():
+        progress = json.loads(done.read_text())
+    elif resume.exists():
+        progress = json.loads((resume / "progress.json").read_text())
+    progress.setdefault("env_steps", 0)
+    if progress["settings"] != settings:
+        raise OtherSettings(
+            f"{out} was trained with other settings ({progress['settings']}): pass the same"
+            " ones, or another --run-root"
+        )
+    if done.exists():
+        return progress
     milestones = [round(args.steps * f) for f in FRACTIONS]
-    load = round(os.getloadavg()[0], 2)
-    started = time.perf_counter()
+    sitting = {"cpu": cpu_name(), "load_avg_1m_before": round(os.getloadavg()[0], 2)}
+    sitting |= {"env_steps_from": progress["env_steps"], "env_steps_to": progress["env_steps"]}
+    sitting["train_s"] = 0.0
+    progress.setdefault("sittings", []).append(sitting)
+    out.mkdir(parents=True, exist_ok=True)
     algo = ppo_config(args, map_name, seed).build_algo()
-    train_s = eval_s = 0.0
-    env_steps, curve, at = 0, [], {}
+    shown = time.perf_counter()
     try:
-        while len(at) < len(milestones):
+        if resume.exists():
+            algo.restore_from_path(str(resume))
+        while len(progress["at"]) < len(milestones):
             t0 = time.perf_counter()
             result = algo.train()
-            train_s += time.perf_counter() - t0
+            sitting["train_s"] += time.perf_counter() - t0
             env_steps = int(result["env_runners"]["num_env_steps_sampled_lifetime"])
-            passed = [m for m in milestones if m <= env_steps and str(m) not in at]
-            if not passed:
-                continue
-            t0 = time.perf_counter()
-            test = greedy_test(
-                algo.get_module(POLICY), map_name, args.eval_episodes, seed + EVAL_SEED_OFFSET
-            )
-            eval_s += time.perf_counter() - t0
-            point = {"env_steps": env_steps, **test}
-            curve.append(point)
-            at |= {str(m): point for m in passed}
-            print(json.dumps({"map": map_name, "seed": seed, **point}), file=sys.stderr)
+            progress["env_steps"] = sitting["env_steps_to"] = env_steps
+            passed = [m for m in milestones if m <= env_steps and str(m) not in progress["at"]]
+            if passed:
+                t0 = time.perf_counter()
+                test = greedy_test(
+                    algo.get_module(POLICY), map_name, args.eval_episodes, seed + EVAL_SEED_OFFSET
+                )
+                progress["eval_s"] += time.perf_counter() - t0
+                point = {"env_steps": env_steps, **test}
+                progress["curve"].append(point)
+                progress["at"] |= {str(m): point for m in passed}
+                print(json.dumps({"map": map_name, "seed": seed, **point}), file=sys.stderr)
+            _checkpoint(algo, resume, progress)
+            if time.perf_counter() > deadline and len(progress["at"]) < len(milestones):
+                return None
+            if time.perf_counter() - shown > PROGRESS_S:
+                shown = time.perf_counter()
+                rate = (env_steps - sitting["env_steps_from"]) / sitting["train_s"]
+                last = progress["curve"][-1]["win_rate"] if progress["curve"] else None
+                print(
+                    f"ppo {map_name} s{seed} | steps {env_steps:,}/{args.steps:,} | "
+                    f"{rate:,.0f} steps/s | test win {_cell(last, '.2f')}",
+                    file=sys.stderr,
+                )
     finally:
         algo.stop()
-    return {
+    train_s = sum(s["train_s"] for s in progress["sittings"])
+    run = {
         "map": map_name,
         "seed": seed,
         "epochs": args.epochs or mappo_epochs(map_name),
-        "env_steps": env_steps,
+        "env_steps": progress["env_steps"],
         "train_wall_s": round(train_s, 1),
-        "eval_wall_s": round(eval_s, 1),
-        "wall_s": round(time.perf_counter() - started, 1),
-        "env_steps_per_s": round(env_steps / train_s, 1),
-        "load_avg_1m_before": load,
-        "test_win_at": {m: p["win_rate"] for m, p in at.items()},
-        "curve": curve,
+        "eval_wall_s": round(progress["eval_s"], 1),
+        "env_steps_per_s": round(progress["env_steps"] / train_s, 1),
+        "sittings": [
+            {
+                **s,
+                "env_steps_per_s": round(
+                    (s["env_steps_to"] - s["env_steps_from"]) / s["train_s"], 1
+                ),
+            }
+            for s in progress["sittings"]
+            if s["train_s"] > 0
+        ],
+        "test_win_at": {m: p["win_rate"] for m, p in progress["at"].items()},
+        "curve": progress["curve"],
+        "settings": settings,
     }
+    done.write_text(json.dumps(run, indent=1))
+    shutil.rmtree(resume)  # nothing reads a finished run's checkpoint; the repo stays light
+    return run
+
+
+def _settings(args: argparse.Namespace) -> dict[str, Any]:
+    """What a run's result depends on: a run is continued only with the same."""
+    skip = ("maps", "seeds", "out", "run_root", "hours", "threads")
+    return {k: v for k, v in vars(args).items() if k not in skip}
+
+
+def _checkpoint(algo: Any, resume: Path, progress: dict[str, Any]) -> None:
+    """RLlib's state and ``progress`` into ``resume``, swapped in whole: a kill at any point
+    leaves the last checkpoint or this one."""
+    fresh, old = resume.with_name("resume.new"), resume.with_name("resume.old")
+    shutil.rmtree(fresh, ignore_errors=True)
+    algo.save_to_path(str(fresh))
+    (fresh / "progress.json").write_text(json.dumps(progress, indent=1))
+    shutil.rmtree(old, ignore_errors=True)
+    if resume.exists():
+        resume.rename(old)
+    fresh.rename(resume)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def _win_at(tests: list[tuple[int, float]], step: int) -> float | None:
@@ -310,29 +396,52 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--envs", type=int, default=8, help="envs stepped together")
     p.add_argument("--threads", type=int, default=1, help="torch threads (our runs use 1)")
     p.add_argument("--out", default=str(RESULTS / "rllib_peer.json"))
+    p.add_argument("--run-root", default=str(RUNS), help="one resumable dir per map and seed")
+    p.add_argument("--hours", type=float, default=0.0, help="stop (resumably) after; 0: never")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    ray.init(include_dashboard=False, log_to_driver=False)
+    started_ray = not ray.is_initialized()
+    if started_ray:
+        ray.init(include_dashboard=False, log_to_driver=False)
+    try:
+        return run_all(args, argv)
+    except OtherSettings as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    finally:
+        if started_ray:
+            ray.shutdown()
+
+
+def run_all(args: argparse.Namespace, argv: list[str] | None) -> int:
+    """Every map and seed, continued where its run dir stopped; the table once all are done."""
     register_skirmish_envs()
     milestones = [round(args.steps * f) for f in FRACTIONS]
-    started = time.perf_counter()
-    runs = [train_one(args, m, s) for m in args.maps for s in args.seeds]
+    deadline = time.perf_counter() + args.hours * 3600 if args.hours else float("inf")
+    runs = []
+    for map_name, seed in ((m, s) for m in args.maps for s in args.seeds):
+        if (run := train_one(args, map_name, seed, deadline)) is None:
+            left = len(args.maps) * len(args.seeds) - len(runs)
+            print(
+                f"--hours {args.hours} spent: {left} runs to go; the same command continues "
+                f"them from {args.run_root}",
+                file=sys.stderr,
+            )
+            return 0
+        runs.append(run)
     ours = our_figures(args.maps, milestones)
     result = {
         "command": "python benchmarks/rllib_peer.py " + " ".join(argv or sys.argv[1:]),
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
         "ray": ray.__version__,
         "torch": torch.__version__,
-        "settings": {k: v for k, v in vars(args).items() if k not in ("maps", "seeds", "out")},
+        "settings": _settings(args),
         "milestones": milestones,
-        "total_s": round(time.perf_counter() - started, 1),
         "runs": runs,
         "ours": ours,
         "table": table(runs, ours, milestones),
     }
     print(result["table"], file=sys.stderr)
     save_result(result, args.out, lambda png: plot(runs, ours, png))
-    ray.shutdown()
     return 0
 
 

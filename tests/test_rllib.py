@@ -1,5 +1,7 @@
-"""RLlib both ways: skirmish passes RLlib's env checker and trains a PPO iteration; RODE trains
-on an RLlib ``MultiAgentEnv`` through ``rllib:`` names (``rode.envs.rllib``)."""
+"""RLlib both ways: skirmish passes RLlib's env checker, and the PPO peer
+(``benchmarks/rllib_peer.py``) trains on skirmish 3m, stops on its budget and continues from its
+run dir; RODE trains on an RLlib ``MultiAgentEnv`` through ``rllib:`` names
+(``rode.envs.rllib``)."""
 
 from __future__ import annotations
 
@@ -146,30 +148,28 @@ def test_rode_trains_on_an_rllib_env(tmp_path: Path) -> None:
     assert rows[-1]["test_battle_won_mean"] is not None
 
 
-def test_ppo_trains_one_iteration_on_skirmish_3m(ray_session: None) -> None:
-    from ray.rllib.algorithms.ppo import PPOConfig
-    from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
-    from ray.rllib.core.rl_module.rl_module import RLModuleSpec
-    from ray.rllib.examples.rl_modules.classes.action_masking_rlm import (
-        ActionMaskingTorchRLModule,
-    )
+def test_the_ppo_peer_stops_on_its_budget_and_continues_from_its_run_dir(
+    ray_session: None, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    from rllib_peer import main
 
-    assert "skirmish/3m" in register_skirmish_envs()
-    module = RLModuleSpec(
-        module_class=ActionMaskingTorchRLModule, model_config={"fcnet_hiddens": [32]}
-    )
-    config = (
-        PPOConfig()
-        .environment("skirmish/3m", env_config={"agent_id_input": True})
-        .env_runners(num_env_runners=0)
-        .multi_agent(policies={"shared"}, policy_mapping_fn=lambda agent, episode, **kw: "shared")
-        .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={"shared": module}))
-        .training(train_batch_size_per_learner=200, minibatch_size=64, num_epochs=1)
-    )
-    algo = config.build_algo()
-    try:
-        result = algo.train()
-    finally:
-        algo.stop()
-    assert result["env_runners"]["num_env_steps_sampled_lifetime"] >= 200
-    assert "shared" in result["learners"]
+    assert "skirmish/3m" in register_skirmish_envs()  # the name the peer's PPOConfig uses
+    runs, out = tmp_path / "runs", tmp_path / "peer.json"
+    argv = ["--maps", "3m", "--steps", "400", "--batch", "200", "--epochs", "1", "--envs", "2"]
+    argv += ["--eval-episodes", "2", "--run-root", str(runs), "--out", str(out)]
+    run = runs / "ppo-3m-s0"
+    assert main([*argv, "--hours", "1e-9"]) == 0  # one iteration, then the budget is spent
+    progress = json.loads((run / "resume" / "progress.json").read_text())
+    assert progress["env_steps"] == 200 and not (run / "result.json").exists()
+    assert not out.exists()
+    assert main(argv) == 0  # continued from the checkpoint: 200 more steps, not 400
+    result = json.loads((run / "result.json").read_text())
+    assert result["env_steps"] == 400 and not (run / "resume").exists()
+    assert [(s["env_steps_from"], s["env_steps_to"]) for s in result["sittings"]] == [
+        (0, 200),
+        (200, 400),
+    ]
+    assert set(result["test_win_at"]) == {"80", "200", "400"}
+    assert "| 3m | RLlib PPO |" in json.loads(out.read_text())["table"]
+    assert main([*argv, "--lr", "0.001"]) == 2  # a finished run is not another's either
