@@ -17,6 +17,7 @@ base:
 run_dirs: benchmarks/queue
 registry: file://runs/reproduce/registry
 cpus_per_trial: 1
+max_failures: 2  # a trial whose actor Ray gives up on continues from its resume/ at once
 trials:
   - {map: corridor, algo: rode, seed: 0, outlier_rule: authors, epsilon_reset_at_fit: true, run: authors/authors-rode-corridor-s0}
   - {map: corridor, algo: rode, seed: 0, outlier_rule: authors, epsilon_reset_at_fit: false, run: authors/authors-rode-noreset-corridor-s0}

@@ -10,6 +10,7 @@ base:
 run_dirs: benchmarks/queue
 registry: file://runs/reproduce/registry
 cpus_per_trial: 1
+max_failures: 2  # a trial whose actor Ray gives up on continues from its resume/ at once
 keep_resume: true  # evaluated by reproduce.py report
 trials:
   - {map: corridor, algo: rode, seed: 0, obs_allies: 5, obs_enemies: 24, agent_id_input: false, last_action_input: false, outlier_rule: authors, epsilon_reset_at_fit: true, run: authors_transfer/authors_transfer-rode-corridor-s0}

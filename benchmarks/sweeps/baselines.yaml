@@ -15,6 +15,7 @@ base:
 run_dirs: benchmarks/queue
 registry: file://runs/reproduce/registry
 cpus_per_trial: 1
+max_failures: 2  # a trial whose actor Ray gives up on continues from its resume/ at once
 grid:
   seed: [0, 1, 2]
   map: [3s5z_vs_3s6z, corridor, 5m_vs_6m]
