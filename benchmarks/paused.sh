@@ -2,11 +2,11 @@
 # Run a command with every sweep trial on this machine paused, for a quiet benchmark beside the
 # reproduction queue:  benchmarks/paused.sh [--max-s S] COMMAND...
 # The trials (ray::ImplicitFunc.train) are stopped with SIGSTOP and continued when the command
-# ends, or after S seconds (default 210) if it runs longer: a pause of over about 7 minutes
-# makes Ray's keepalive give the trials' actors up (benchmarks/README.md, "Pausing a grid").
+# ends, or after S seconds (default 120) if it runs longer: pauses of 2-3 minutes or more
+# have made Ray's keepalive give the trials' actors up (benchmarks/README.md, "Pausing a grid").
 # PAUSED_PATTERN (a pgrep -f pattern) pauses other processes instead.
 set -euo pipefail
-max_s=210
+max_s=120
 if [[ ${1:-} == --max-s ]]; then max_s=$2; shift 2; fi
 (( $# )) || { echo "usage: $0 [--max-s S] COMMAND..." >&2; exit 2; }
 mapfile -t trials < <(pgrep -f "${PAUSED_PATTERN:-^ray::ImplicitFunc.train}" || true)
