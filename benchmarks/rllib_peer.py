@@ -168,23 +168,21 @@ def train_one(
     is not bit-for-bit an unbroken one (the envs' random streams start again)."""
     out = run_dir(Path(args.run_root), map_name, seed)
     settings, resume, done = _settings(args), out / "resume", out / "result.json"
-    progress: dict[str, Any] = {"eval_s": 0.0, "curve": [], "at": {}, "settings": settings}
     if done.exists():
-        progress = json.loads(done.read_text())
-    elif resume.exists():
-        progress = json.loads((resume / "progress.json").read_text())
-    progress.setdefault("env_steps", 0)
-    if progress["settings"] != settings:
-        raise OtherSettings(
-            f"{out} was trained with other settings ({progress['settings']}): pass the same"
-            " ones, or another --run-root"
-        )
-    if done.exists():
-        return progress
+        return _same_settings(out, json.loads(done.read_text()), settings)
+    progress: dict[str, Any] = (
+        _same_settings(out, json.loads((resume / "progress.json").read_text()), settings)
+        if resume.exists()
+        else {"env_steps": 0, "eval_s": 0.0, "curve": [], "at": {}, "settings": settings}
+    )
     milestones = [round(args.steps * f) for f in FRACTIONS]
-    sitting = {"cpu": cpu_name(), "load_avg_1m_before": round(os.getloadavg()[0], 2)}
-    sitting |= {"env_steps_from": progress["env_steps"], "env_steps_to": progress["env_steps"]}
-    sitting["train_s"] = 0.0
+    sitting = {
+        "cpu": cpu_name(),
+        "load_avg_1m_before": round(os.getloadavg()[0], 2),
+        "env_steps_from": progress["env_steps"],
+        "env_steps_to": progress["env_steps"],
+        "train_s": 0.0,
+    }
     progress.setdefault("sittings", []).append(sitting)
     out.mkdir(parents=True, exist_ok=True)
     algo = ppo_config(args, map_name, seed).build_algo()
@@ -249,6 +247,16 @@ def train_one(
     done.write_text(json.dumps(run, indent=1))
     shutil.rmtree(resume)  # nothing reads a finished run's checkpoint; the repo stays light
     return run
+
+
+def _same_settings(out: Path, saved: dict[str, Any], settings: dict[str, Any]) -> dict[str, Any]:
+    """``saved`` (a run's progress or result), or OtherSettings if it was trained otherwise."""
+    if saved["settings"] != settings:
+        raise OtherSettings(
+            f"{out} was trained with other settings ({saved['settings']}): pass the same"
+            " ones, or another --run-root"
+        )
+    return saved
 
 
 def _settings(args: argparse.Namespace) -> dict[str, Any]:
