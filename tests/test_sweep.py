@@ -55,6 +55,23 @@ def _trial_dirs(sweep_dir: Path) -> list[Path]:
     return sorted(p for p in sweep_dir.iterdir() if re.fullmatch(r"[0-9a-f]+_\d{5}", p.name))
 
 
+def _tune_recorded(sweep_dir: Path, trial: Path, index: int) -> bool:
+    """Whether Tune's experiment state on disk names the trial's checkpoint ``index``: the
+    checkpoint a resume goes back to. The state keeps each trial's checkpoint manager as a
+    hex-encoded pickle, whose path strings are plain UTF-8."""
+    name = f"{trial.name}/checkpoint_{index:06d}".encode()
+    for state in sweep_dir.glob("experiment_state-*.json"):
+        try:
+            trial_data = json.loads(state.read_text())["trial_data"]
+        except (json.JSONDecodeError, KeyError):
+            continue  # caught mid-write
+        for _, trial_json in trial_data:
+            manager = json.loads(trial_json).get("checkpoint_manager", {})
+            if name in bytes.fromhex(manager.get("value", "")):
+                return True
+    return False
+
+
 def test_asha_stops_the_trial_worst_at_the_grace_period(ray_session: None, tmp_path: Path) -> None:
     """epsilon is 0.05 at 200 steps with a 200-step anneal and about 1 with a long one: the
     second trial is worse (mode min) at the grace period and must stop there."""
@@ -110,11 +127,12 @@ def resumed(ray_session: None, tmp_path_factory: pytest.TempPathFactory) -> dict
             [*RODE, "sweep", str(spec_path), *address], stdout=err, stderr=err, env=env
         )
         try:
-            # Tune has taken in the first of the second trial's two checkpoints (the trial
-            # waits in tune.report until the driver has) and still keeps both.
+            # The second trial's second checkpoint is on disk and in Tune's saved experiment
+            # state (the dir alone is not enough: under load the state was written after the
+            # kill, and the resume went back to the first checkpoint).
             def second_saved_twice() -> bool:
                 trials = _trial_dirs(sweep_dir)
-                return len(trials) == 2 and (trials[1] / "checkpoint_000001").is_dir()
+                return len(trials) == 2 and _tune_recorded(sweep_dir, trials[1], 1)
 
             _wait_for("second checkpoint of the second trial", second_saved_twice, driver, log)
         finally:
