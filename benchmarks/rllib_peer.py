@@ -33,6 +33,11 @@ ReLU layers. Where this differs from MAPPO, and why:
   SMAC maps); ``SkirmishMultiAgentEnv.state()`` is there for a critic that wants it;
 - no value normalisation (PopArt) and no death masking: RLlib's PPO has neither, and a dead
   unit here leaves the episode rather than sending zeros;
+- no clip on the value loss: RLlib's ``vf_clip_param`` (default 10) clamps the squared error,
+  which zeroes the critic's gradient wherever its error is above 3.2, on returns of up to 20
+  here; MAPPO uses a Huber loss on normalised values instead. On 3m, seed 0, RLlib's default
+  won 0.53 / 0.47 / 0.50 of the tests at 200K / 500K / 1M, no clip 0.78 at 200K
+  (``--vf-clip 10`` is RLlib's default again);
 - MAPPO takes the whole batch as one minibatch; RLlib caps ``minibatch_size`` at the train
   batch, 3,200, but counts it in agent steps, so an epoch is about one minibatch per agent.
 
@@ -111,6 +116,7 @@ def ppo_config(args: argparse.Namespace, map_name: str, seed: int) -> Any:
             clip_param=args.clip,
             entropy_coeff=args.entropy,
             grad_clip=args.grad_clip,
+            vf_clip_param=args.vf_clip or float("inf"),
             train_batch_size_per_learner=args.batch,
             minibatch_size=args.minibatch or args.batch,
             num_epochs=args.epochs or mappo_epochs(map_name),
@@ -396,6 +402,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clip", type=float, default=0.2)
     p.add_argument("--entropy", type=float, default=0.01)
     p.add_argument("--grad-clip", type=float, default=10.0)
+    p.add_argument("--vf-clip", type=float, default=0.0, help="RLlib's vf_clip_param; 0: none")
     p.add_argument("--epochs", type=int, default=0, help="0: MAPPO's (15 easy, 5 hard maps)")
     p.add_argument("--batch", type=int, default=3200, help="env steps per update")
     p.add_argument("--minibatch", type=int, default=0, help="agent steps; 0: --batch")
