@@ -96,7 +96,10 @@ DEADLINE_S = 60  # the first session's: Tune and two trials take half of it to s
 
 
 def _rows(run_dir: Path) -> list[dict[str, Any]]:
-    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    """The run's metrics rows; none before its first log interval (a loaded machine can reach
+    the deadline first)."""
+    path = run_dir / "metrics.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
 
 
 def _grid(tmp_path: Path, trials: list[dict[str, Any]], **keys: Any) -> Any:
@@ -134,7 +137,7 @@ def test_a_grid_over_committed_run_dirs_continues_where_each_run_stands(
     run_sweep(first, quiet=True)
     stopped = kept_steps(queue / PART)
     assert stopped is not None and 0 < stopped < 10**7, "the deadline left no checkpoint"
-    assert _rows(queue / PART)[-1]["env_steps"] <= stopped
+    assert all(row["env_steps"] <= stopped for row in _rows(queue / PART))
     assert _rows(queue / DONE)[-1]["env_steps"] == BUDGET and not (queue / DONE / RESUME).exists()
     done_rows = (queue / DONE / "metrics.jsonl").read_text()
     part_rows = _rows(queue / PART)
