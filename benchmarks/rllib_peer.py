@@ -38,8 +38,14 @@ ReLU layers. Where this differs from MAPPO, and why:
   here; MAPPO uses a Huber loss on normalised values instead. On 3m, seed 0, RLlib's default
   won 0.53 / 0.47 / 0.50 of the tests at 200K / 500K / 1M, no clip 0.78 at 200K
   (``--vf-clip 10`` is RLlib's default again);
-- MAPPO takes the whole batch as one minibatch; RLlib caps ``minibatch_size`` at the train
-  batch, 3,200, but counts it in agent steps, so an epoch is about one minibatch per agent.
+- the batch as MAPPO counts it: RLlib counts ``train_batch_size_per_learner`` in env steps
+  but ``minibatch_size`` in agent steps (capped at the train batch), so 3,200 env steps as one
+  minibatch would be one minibatch per agent, n_agents times MAPPO's SGD steps an epoch. Here
+  steps are counted by agent (``count_steps_by="agent_steps"``), the batch is ``--batch`` x
+  n_agents agent steps and an epoch splits it into ``--minibatches`` (MAPPO's
+  ``num_mini_batch``: 1 on SMAC); ``--minibatches 0`` keeps RLlib's env-step batch with
+  3,200-agent-step minibatches. On 2s3z, seed 0, that won 0.38 / 0.72 / 0.56 at 200K / 500K /
+  1M.
 
 Our figures are read from the run dirs of ``benchmarks/reproduce.py``'s plain grids
 (``benchmark``, ``easy``: QMIX and RODE without ablation, 3 seeds), medians over seeds at the
@@ -103,11 +109,20 @@ def ppo_config(args: argparse.Namespace, map_name: str, seed: int) -> Any:
             "vf_share_layers": False,
         },
     )
+    if args.minibatches:  # MAPPO's: counted in agent steps, split evenly
+        agent_steps = args.batch * get_map(map_name).n_agents
+        batch = {"train": agent_steps, "minibatch": agent_steps // args.minibatches}
+    else:  # RLlib's: the train batch in env steps, minibatches of as many agent steps
+        batch = {"train": args.batch, "minibatch": args.batch}
     return (
         PPOConfig()
         .environment(f"skirmish/{map_name}", env_config={"agent_id_input": True})
         .env_runners(num_env_runners=0, num_envs_per_env_runner=args.envs)
-        .multi_agent(policies={POLICY}, policy_mapping_fn=lambda agent, episode, **kw: POLICY)
+        .multi_agent(
+            policies={POLICY},
+            policy_mapping_fn=lambda agent, episode, **kw: POLICY,
+            count_steps_by="agent_steps" if args.minibatches else "env_steps",
+        )
         .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={POLICY: module}))
         .training(
             lr=args.lr,
@@ -117,8 +132,8 @@ def ppo_config(args: argparse.Namespace, map_name: str, seed: int) -> Any:
             entropy_coeff=args.entropy,
             grad_clip=args.grad_clip,
             vf_clip_param=args.vf_clip or float("inf"),
-            train_batch_size_per_learner=args.batch,
-            minibatch_size=args.minibatch or args.batch,
+            train_batch_size_per_learner=batch["train"],
+            minibatch_size=batch["minibatch"],
             num_epochs=args.epochs or mappo_epochs(map_name),
         )
         .debugging(seed=seed, log_level="ERROR")
@@ -390,7 +405,7 @@ def plot(runs: list[dict[str, Any]], ours: dict[str, dict[str, Any]], out: Path)
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--maps", nargs="+", default=list(MAPS))
     p.add_argument("--seeds", nargs="+", type=int, default=[0])
@@ -405,7 +420,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vf-clip", type=float, default=0.0, help="RLlib's vf_clip_param; 0: none")
     p.add_argument("--epochs", type=int, default=0, help="0: MAPPO's (15 easy, 5 hard maps)")
     p.add_argument("--batch", type=int, default=3200, help="env steps per update")
-    p.add_argument("--minibatch", type=int, default=0, help="agent steps; 0: --batch")
+    p.add_argument(
+        "--minibatches", type=int, default=1, help="per epoch (MAPPO's); 0: RLlib's counting"
+    )
     p.add_argument("--hidden", type=int, default=64)
     p.add_argument("--layers", type=int, default=2)
     p.add_argument("--envs", type=int, default=8, help="envs stepped together")
@@ -413,7 +430,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=str(RESULTS / "rllib_peer.json"))
     p.add_argument("--run-root", default=str(RUNS), help="one resumable dir per map and seed")
     p.add_argument("--hours", type=float, default=0.0, help="stop (resumably) after; 0: never")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = main_parser().parse_args(argv)
     torch.set_num_threads(args.threads)
     started_ray = not ray.is_initialized()
     if started_ray:
