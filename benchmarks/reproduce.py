@@ -78,6 +78,9 @@ WIN_AT_HEADS = tuple(f"win at {m // 1000}K" for m in MILESTONES)
 # seed swings by 0.3 between evaluations there, the mean of ten moves far less.
 MEAN_WINDOW = (400_000, 500_000)
 WINDOW_HEAD = f"mean win {MEAN_WINDOW[0] // 1000}-{MEAN_WINDOW[1] // 1000}K"
+# And the tests in the last 100K of the run's budget: where a 1M run ended, as steadily.
+LAST = 100_000
+LAST_HEAD = f"mean win, last {LAST // 1000}K"
 SOLVED_HEAD = f"first win >= {SOLVED}"
 TRANSFER_TARGETS = ("corridor_2x", "corridor_3x")
 EVAL_EPISODES = 32  # greedy episodes of a transfer or values evaluation
@@ -361,14 +364,14 @@ def _markdown(table: list[dict]) -> str:
         if any(k in row for row in table)
     ]
     head = ["run", "seed", "env steps", "budget", *WIN_AT_HEADS, WINDOW_HEAD, SOLVED_HEAD]
-    head += ["test win", "wall h"]
+    head += ["test win", LAST_HEAD, "wall h"]
     head += extra
     rows = []
     for row in table:
         cells = [row["run"], row["seed"], _cell(row["env_steps"]), _cell(row["budget"])]
         cells += [_cell(row["test_win_at"][str(m)]) for m in MILESTONES]
         cells += [_cell(row[k]) for k in ("test_win_window_mean", "first_solved_env_steps")]
-        cells.append(_cell(row["test_win_rate"]))
+        cells += [_cell(row["test_win_rate"]), _cell(row["test_win_last_mean"])]
         cells += [row["wall_hours"], *(_cell(row.get(k)) for k in extra)]
         rows.append(cells)
     return _table(head, rows)
@@ -393,6 +396,7 @@ def _medians(table: list[dict]) -> list[dict]:
         done = [r for r in rows if _finished(r)]
         first = float(np.median([r["first_solved_env_steps"] or np.inf for r in done] or [np.inf]))
         finals = [r["test_win_rate"] for r in done if r["test_win_rate"] is not None]
+        lasts = [r["test_win_last_mean"] for r in done if r["test_win_last_mean"] is not None]
         out.append(
             {
                 "variant": variant,
@@ -402,6 +406,7 @@ def _medians(table: list[dict]) -> list[dict]:
                 "test_win_window_mean": float(np.median(means)) if means else None,
                 "first_solved_env_steps": None if first == np.inf else int(first),
                 "final_test_win": float(np.median(finals)) if finals else None,
+                "test_win_last_mean": float(np.median(lasts)) if lasts else None,
             }
         )
     return out
@@ -416,6 +421,7 @@ def _medians_markdown(medians: list[dict]) -> str:
         "finished",
         SOLVED_HEAD,
         "final win",
+        LAST_HEAD,
     ]
     rows = []
     for g in medians:
@@ -424,6 +430,7 @@ def _medians_markdown(medians: list[dict]) -> str:
         cells.append(_cell(g["test_win_window_mean"]))
         cells.append(", ".join(map(str, g["finished_seeds"])) or "none")
         cells += [_cell(g["first_solved_env_steps"]), _cell(g["final_test_win"])]
+        cells.append(_cell(g["test_win_last_mean"]))
         rows.append(cells)
     return _table(head, rows)
 
@@ -497,25 +504,34 @@ def _summary(queue: Queue, run: Run) -> dict[str, object]:
         "env_steps": queue.done_steps(run),
         "test_win_rate": tests[-1]["test_battle_won_mean"] if tests else None,
         "test_return": tests[-1].get("test_return_mean") if tests else None,
-        **_milestones(tests),
+        **_milestones(tests, run.steps),
         "wall_hours": round(_wall_seconds(rows) / 3600, 2),
         **at_t_e,
     }
 
 
-def _milestones(tests: list[dict]) -> dict[str, object]:
-    """Sample efficiency: the test win at fixed budgets and the first step it reached SOLVED."""
+def _milestones(tests: list[dict], budget: int) -> dict[str, object]:
+    """Sample efficiency: the test win at fixed budgets and the first step it reached SOLVED;
+    and the mean win over the budget's last LAST steps, where the run ended."""
     wins = [(int(r["env_steps"]), float(r["test_battle_won_mean"])) for r in tests]
     at = {}
     for m in MILESTONES:
         # The latest test at or before m, and only where the run got that far.
         before = [w for step, w in wins if step <= m]
         at[str(m)] = before[-1] if before and wins[-1][0] >= m else None
-    lo, hi = MEAN_WINDOW
-    window = [w for step, w in wins if lo < step <= hi]
-    mean = float(np.mean(window)) if window and wins[-1][0] >= hi else None
     first = next((step for step, w in wins if w >= SOLVED), None)
-    return {"test_win_at": at, "test_win_window_mean": mean, "first_solved_env_steps": first}
+    return {
+        "test_win_at": at,
+        "test_win_window_mean": _window_mean(wins, *MEAN_WINDOW),
+        "test_win_last_mean": _window_mean(wins, budget - LAST, budget),
+        "first_solved_env_steps": first,
+    }
+
+
+def _window_mean(wins: list[tuple[int, float]], lo: int, hi: int) -> float | None:
+    """The mean of the tests in (lo, hi], where the run got to hi."""
+    window = [w for step, w in wins if lo < step <= hi]
+    return float(np.mean(window)) if window and wins[-1][0] >= hi else None
 
 
 def _wall_seconds(rows: list[dict], start: int = 0) -> float:

@@ -220,22 +220,26 @@ def test_list_defaults_to_every_experiment_and_names_an_unknown_one(
 def test_milestones_quote_the_latest_test_before_each_budget_and_the_first_solved_step() -> None:
     wins = [(100_000, 0.0), (190_000, 0.5), (210_000, 0.95), (300_000, 0.8), (400_000, 1.0)]
     tests = [{"env_steps": s, "test_battle_won_mean": w} for s, w in wins]
-    got = reproduce._milestones(tests)
+    got = reproduce._milestones(tests, 1_000_000)
     # 500K is past the last test: the run did not get there, so no number is quoted for it.
     assert got["test_win_at"] == {"200000": 0.5, "300000": 0.8, "500000": None}
     assert got["first_solved_env_steps"] == 210_000
     # Nor a window mean: the run stopped inside (400K, 500K].
     assert got["test_win_window_mean"] is None
-    assert reproduce._milestones(tests[:2]) == {
+    assert reproduce._milestones(tests[:2], 1_000_000) == {
         "test_win_at": {"200000": None, "300000": None, "500000": None},
         "test_win_window_mean": None,
+        "test_win_last_mean": None,
         "first_solved_env_steps": None,
     }
     # The tests after 400K up to 500K are averaged; 400K itself and 510K are outside.
     later = [(450_000, 0.25), (500_000, 0.75), (510_000, 0.0)]
     tests += [{"env_steps": s, "test_battle_won_mean": w} for s, w in later]
-    got = reproduce._milestones(tests)
+    got = reproduce._milestones(tests, 1_000_000)
     assert got["test_win_at"]["500000"] == 0.75 and got["test_win_window_mean"] == 0.5
+    assert got["test_win_last_mean"] is None  # 1M's last 100K not reached
+    # A 510K budget's last 100K: (410K, 510K].
+    assert reproduce._milestones(tests, 510_000)["test_win_last_mean"] == pytest.approx(1 / 3)
 
 
 def test_list_estimates_what_is_left_from_the_speeds_logged_so_far(
@@ -272,6 +276,7 @@ def test_medians_group_seeds_and_count_an_unsolved_seed_as_never() -> None:
             "test_win_window_mean": window,
             "first_solved_env_steps": first,
             "test_win_rate": last,
+            "test_win_last_mean": last - 0.1,
         }
 
     table = [
@@ -286,13 +291,15 @@ def test_medians_group_seeds_and_count_an_unsolved_seed_as_never() -> None:
     assert group["test_win_at"] == {"200000": pytest.approx(0.2), "300000": None, "500000": None}
     assert group["test_win_window_mean"] == pytest.approx(0.3)  # median of 0.3, 0.5, 0.1
     assert group["first_solved_env_steps"] == 500_000 and group["final_test_win"] == 0.9
+    assert group["test_win_last_mean"] == pytest.approx(0.8)  # finished seeds: 0.9, 0.4, 0.8
     (most_unsolved,) = reproduce._medians(table[1:2])
     assert most_unsolved["first_solved_env_steps"] is None
     (unfinished,) = reproduce._medians(table[3:])
     assert unfinished["first_solved_env_steps"] is None and unfinished["final_test_win"] is None
+    assert unfinished["test_win_last_mean"] is None
     assert (
         "| benchmark-rode-3s_vs_5z | 0, 1, 2, 3 | 0.200 | - | - | 0.300 | 0, 1, 2 | 500,000 |"
-        " 0.900 |" in (reproduce._medians_markdown([group]))
+        " 0.900 | 0.800 |" in (reproduce._medians_markdown([group]))
     )
 
 
