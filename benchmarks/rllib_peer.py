@@ -44,8 +44,9 @@ ReLU layers. Where this differs from MAPPO, and why:
   steps are counted by agent (``count_steps_by="agent_steps"``), the batch is ``--batch`` x
   n_agents agent steps and an epoch splits it into ``--minibatches`` (MAPPO's
   ``num_mini_batch``: 1 on SMAC); ``--minibatches 0`` keeps RLlib's env-step batch with
-  3,200-agent-step minibatches. On 2s3z, seed 0, that won 0.38 / 0.72 / 0.56 at 200K / 500K /
-  1M.
+  3,200-agent-step minibatches. Its runs are in ``benchmarks/queue/rllib_peer_rllib_batch/``
+  (``--minibatches 0 --run-root`` there): 3m won 0.84 / 1.00 / 1.00 at 200K / 500K / 1M, 2s3z
+  0.38 / 0.72 / 0.56.
 
 Our figures are read from the run dirs of ``benchmarks/reproduce.py``'s plain grids
 (``benchmark``, ``easy``: QMIX and RODE without ablation, 3 seeds), medians over seeds at the
