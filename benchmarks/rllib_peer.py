@@ -176,7 +176,7 @@ class OtherSettings(Exception):
 
 
 def run_dir(root: Path, map_name: str, seed: int) -> Path:
-    return root / f"ppo-{map_name}-s{seed}"
+    return root.resolve() / f"ppo-{map_name}-s{seed}"  # RLlib reads absolute paths only
 
 
 def train_one(

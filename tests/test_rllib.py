@@ -155,7 +155,8 @@ def test_the_ppo_peer_stops_on_its_budget_and_continues_from_its_run_dir(
     from rllib_peer import main
 
     assert "skirmish/3m" in register_skirmish_envs()  # the name the peer's PPOConfig uses
-    runs, out = tmp_path / "runs", tmp_path / "peer.json"
+    monkeypatch.chdir(tmp_path)
+    runs, out = Path("runs"), tmp_path / "peer.json"  # a relative run root, as users write it
     argv = ["--maps", "3m", "--steps", "400", "--batch", "200", "--epochs", "1", "--envs", "2"]
     argv += ["--eval-episodes", "2", "--run-root", str(runs), "--out", str(out)]
     run = runs / "ppo-3m-s0"
