@@ -48,10 +48,11 @@ ReLU layers. Where this differs from MAPPO, and why:
   (``--minibatches 0 --run-root`` there): 3m won 0.84 / 1.00 / 1.00 at 200K / 500K / 1M, 2s3z
   0.38 / 0.72 / 0.56.
 
-Our figures are read from the run dirs of ``benchmarks/reproduce.py``'s plain grids
-(``benchmark``, ``easy``: QMIX and RODE without ablation, 3 seeds), medians over seeds at the
-same env steps; their speeds come from other sittings and a busier machine, so compare those
-with care. No grid ran 3m, so its rows have no figures of ours.
+Our figures are read from the run dirs of ``benchmarks/reproduce.py``'s grids (``OURS``: QMIX
+from ``benchmark`` and ``easy``; RODE as it runs now from ``authors``; the first reproduction's
+RODE, the paper's outlier rule, from ``benchmark`` and ``easy``), medians over 3 seeds at the
+same env steps; their speeds come from other sittings and machines, so compare those with
+care. No grid ran 3m, so its rows have no figures of ours.
 """
 
 from __future__ import annotations
@@ -82,8 +83,13 @@ from rode.evaluation import EVAL_SEED_OFFSET
 RESULTS = Path(__file__).resolve().parent / "results"
 MAPS = ("3m", "2s3z", "3s5z_vs_3s6z")
 FRACTIONS = (0.2, 0.5, 1.0)  # of --steps: 200K, 500K, 1M at the default
-OUR_GRIDS = ("benchmark", "easy")  # reproduce.py's plain QMIX / RODE runs
-OUR_ALGOS = ("qmix", "rode")
+# Our rows: reproduce.py's runs named <prefix>-<map>-s<seed>, one label for a set of prefixes.
+# RODE as it runs by default now (the authors grid) apart from the first reproduction's RODE.
+OURS = {
+    "QMIX": ("benchmark/benchmark-qmix", "easy/easy-qmix"),
+    "RODE": ("authors/authors-rode",),
+    "RODE, paper's rule": ("benchmark/benchmark-rode", "easy/easy-rode"),
+}
 POLICY = "shared"
 RUNS = QUEUE / "rllib_peer"
 PROGRESS_S = 60.0  # a progress line at most this often
@@ -308,38 +314,40 @@ def _win_at(tests: list[tuple[int, float]], step: int) -> float | None:
 
 
 def our_figures(maps: list[str], milestones: list[int]) -> dict[str, dict[str, Any]]:
-    """Per map and algorithm: median test win at each milestone and median env steps/s."""
-    runs: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for grid in OUR_GRIDS:
-        for run_json in sorted((QUEUE / grid).glob("*/run.json")):
-            run = json.loads(run_json.read_text())
-            if run["map"] not in maps or run["algo"] not in OUR_ALGOS or run["ablation"] != "none":
-                continue
-            lines = (run_json.parent / "metrics.jsonl").read_text().splitlines()
-            rows = [json.loads(line) for line in lines]
-            tests = [
-                (int(r["env_steps"]), float(r["test_battle_won_mean"]))
-                for r in rows
-                if r.get("test_battle_won_mean") is not None
-            ]
-            wall = _wall_seconds(rows)
-            runs.setdefault((run["map"], run["algo"]), []).append(
-                {
-                    "run": f"{grid}/{run_json.parent.name}",
-                    "win_at": {str(m): _win_at(tests, m) if tests else None for m in milestones},
-                    "steps_per_s": rows[-1]["env_steps"] / wall if wall else None,
-                }
-            )
+    """Per map and OURS label: median test win at each milestone and median env steps/s."""
     out: dict[str, dict[str, Any]] = {}
-    for (map_name, algo), found in sorted(runs.items()):
-        out.setdefault(map_name, {})[algo] = {
-            "runs": [r["run"] for r in found],
-            "test_win_at": {
-                str(m): _median([r["win_at"][str(m)] for r in found]) for m in milestones
-            },
-            "env_steps_per_s": _median([r["steps_per_s"] for r in found]),
-        }
+    for map_name in maps:
+        for label, prefixes in OURS.items():
+            found = [
+                _our_run(d)
+                for prefix in prefixes
+                for d in sorted(QUEUE.glob(f"{prefix}-{map_name}-s*"))
+                if d.name.rsplit("-s", 1)[1].isdigit() and (d / "metrics.jsonl").exists()
+            ]
+            if found:
+                out.setdefault(map_name, {})[label] = {
+                    "runs": [str(d.relative_to(QUEUE)) for d, _, _ in found],
+                    "test_win_at": {
+                        str(m): _median(
+                            [_win_at(tests, m) if tests else None for _, tests, _ in found]
+                        )
+                        for m in milestones
+                    },
+                    "env_steps_per_s": _median([speed for _, _, speed in found]),
+                }
     return out
+
+
+def _our_run(run: Path) -> tuple[Path, list[tuple[int, float]], float | None]:
+    """A run dir's tests (env steps, win rate) and its env steps/s over its logged wall time."""
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    tests = [
+        (int(r["env_steps"]), float(r["test_battle_won_mean"]))
+        for r in rows
+        if r.get("test_battle_won_mean") is not None
+    ]
+    wall = _wall_seconds(rows)
+    return run, tests, rows[-1]["env_steps"] / wall if wall else None
 
 
 def _median(values: list[float | None]) -> float | None:
@@ -366,9 +374,9 @@ def table(
                 },
                 "env_steps_per_s": _median([r["env_steps_per_s"] for r in mine]),
             },
-            **{a.upper(): f for a, f in ours.get(map_name, {}).items()},
+            **ours.get(map_name, {}),
         }
-        for name in ("RLlib PPO", *(a.upper() for a in OUR_ALGOS)):
+        for name in ("RLlib PPO", *OURS):
             f = rows.get(name, {})
             cells = [_cell(f.get("test_win_at", {}).get(str(m)), ".2f") for m in milestones]
             speed = _cell(f.get("env_steps_per_s"), ",.0f")
@@ -392,10 +400,10 @@ def plot(runs: list[dict[str, Any]], ours: dict[str, dict[str, Any]], out: Path)
         for r in (r for r in runs if r["map"] == map_name):
             points = [(p["env_steps"], p["win_rate"]) for p in r["curve"]]
             ax.plot(*zip(*points, strict=True), "o-", label=f"RLlib PPO s{r['seed']}")
-        for algo, f in ours.get(map_name, {}).items():
+        for label, f in ours.get(map_name, {}).items():
             points = [(int(m), w) for m, w in f["test_win_at"].items() if w is not None]
             if points:
-                ax.plot(*zip(*points, strict=True), "s--", label=f"{algo.upper()} (median)")
+                ax.plot(*zip(*points, strict=True), "s--", label=f"{label} (median)")
         ax.set_title(map_name)
         ax.set_xlabel("env steps")
         ax.set_ylim(-0.05, 1.05)
