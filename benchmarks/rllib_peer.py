@@ -38,15 +38,15 @@ ReLU layers. Where this differs from MAPPO, and why:
   here; MAPPO uses a Huber loss on normalised values instead. On 3m, seed 0, RLlib's default
   won 0.53 / 0.47 / 0.50 of the tests at 200K / 500K / 1M, no clip 0.78 at 200K
   (``--vf-clip 10`` is RLlib's default again);
-- the batch as MAPPO counts it: RLlib counts ``train_batch_size_per_learner`` in env steps
-  but ``minibatch_size`` in agent steps (capped at the train batch), so 3,200 env steps as one
-  minibatch would be one minibatch per agent, n_agents times MAPPO's SGD steps an epoch. Here
-  steps are counted by agent (``count_steps_by="agent_steps"``), the batch is ``--batch`` x
-  n_agents agent steps and an epoch splits it into ``--minibatches`` (MAPPO's
-  ``num_mini_batch``: 1 on SMAC); ``--minibatches 0`` keeps RLlib's env-step batch with
-  3,200-agent-step minibatches. Its runs are in ``benchmarks/queue/rllib_peer_rllib_batch/``
-  (``--minibatches 0 --run-root`` there): 3m won 0.84 / 1.00 / 1.00 at 200K / 500K / 1M, 2s3z
-  0.38 / 0.72 / 0.56.
+- n_agents minibatches an epoch where MAPPO takes one: RLlib counts
+  ``train_batch_size_per_learner`` in env steps but ``minibatch_size`` in agent steps (capped
+  at the train batch), so a 3,200-env-step batch is split into minibatches of 3,200 agent
+  steps, n_agents times MAPPO's SGD steps an epoch (``--minibatches 0``, the default). MAPPO's
+  way is ``--minibatches 1``: steps counted by agent (``count_steps_by="agent_steps"``), the
+  batch ``--batch`` x n_agents agent steps, split into that many minibatches (MAPPO's
+  ``num_mini_batch``). It learned more slowly: on 2s3z, seed 0, 0.03 / 0.31 / 0.50 of the tests
+  at 200K / 500K / 1M against 0.38 / 0.72 / 0.56 (``benchmarks/queue/rllib_peer_mappo_batch/``,
+  ``--minibatches 1 --run-root`` there).
 
 Our figures are read from the run dirs of ``benchmarks/reproduce.py``'s grids (``OURS``: QMIX
 from ``benchmark`` and ``easy``; RODE as it runs now from ``authors``; the first reproduction's
@@ -430,7 +430,10 @@ def main_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=0, help="0: MAPPO's (15 easy, 5 hard maps)")
     p.add_argument("--batch", type=int, default=3200, help="env steps per update")
     p.add_argument(
-        "--minibatches", type=int, default=1, help="per epoch (MAPPO's); 0: RLlib's counting"
+        "--minibatches",
+        type=int,
+        default=0,
+        help="per epoch of a batch counted in agent steps (MAPPO: 1); 0: RLlib's counting",
     )
     p.add_argument("--hidden", type=int, default=64)
     p.add_argument("--layers", type=int, default=2)

@@ -161,23 +161,26 @@ def test_the_ppo_peer_stops_on_its_budget_and_continues_from_its_run_dir(
     argv += ["--eval-episodes", "2", "--run-root", str(runs), "--out", str(out)]
     run = runs / "ppo-3m-s0"
     assert main([*argv, "--hours", "1e-9"]) == 0  # one iteration, then the budget is spent
-    first = json.loads((run / "resume" / "progress.json").read_text())["env_steps"]
-    assert 200 <= first < 400 and not (run / "result.json").exists()  # 600 agent steps' worth
+    progress = json.loads((run / "resume" / "progress.json").read_text())
+    assert progress["env_steps"] == 200 and not (run / "result.json").exists()
     assert not out.exists()
-    assert main(argv) == 0  # continued from the checkpoint, not from 0
+    assert main(argv) == 0  # continued from the checkpoint: 200 more steps, not 400
     result = json.loads((run / "result.json").read_text())
-    assert result["env_steps"] >= 400 and not (run / "resume").exists()
+    assert result["env_steps"] == 400 and not (run / "resume").exists()
     assert [(s["env_steps_from"], s["env_steps_to"]) for s in result["sittings"]] == [
-        (0, first),
-        (first, result["env_steps"]),
+        (0, 200),
+        (200, 400),
     ]
     assert set(result["test_win_at"]) == {"80", "200", "400"}
     assert "| 3m | RLlib PPO |" in json.loads(out.read_text())["table"]
     assert main([*argv, "--lr", "0.001"]) == 2  # a finished run is not another's either
 
 
-def test_the_ppo_peer_counts_its_batch_as_mappo_does(monkeypatch: pytest.MonkeyPatch) -> None:
-    """--batch env steps x n_agents agent steps, split into --minibatches; 0 is RLlib's way."""
+def test_the_ppo_peer_counts_its_batch_as_rllib_or_as_mappo_does(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """RLlib's counting by default; --minibatches N: --batch env steps x n_agents agent steps,
+    split into N."""
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "benchmarks"))
     from rllib_peer import main_parser, ppo_config
 
@@ -185,6 +188,6 @@ def test_the_ppo_peer_counts_its_batch_as_mappo_does(monkeypatch: pytest.MonkeyP
         c = ppo_config(main_parser().parse_args(["--batch", "100", *argv]), "2s3z", 0)
         return c.train_batch_size_per_learner, c.minibatch_size, c.count_steps_by
 
-    assert config() == (500, 500, "agent_steps")
+    assert config() == (100, 100, "env_steps")
+    assert config("--minibatches", "1") == (500, 500, "agent_steps")
     assert config("--minibatches", "2") == (500, 250, "agent_steps")
-    assert config("--minibatches", "0") == (100, 100, "env_steps")
