@@ -403,7 +403,8 @@ def plot(runs: list[dict[str, Any]], ours: dict[str, dict[str, Any]], out: Path)
         for label, f in ours.get(map_name, {}).items():
             points = [(int(m), w) for m, w in f["test_win_at"].items() if w is not None]
             if points:
-                ax.plot(*zip(*points, strict=True), "s--", label=f"{label} (median)")
+                color = f"C{1 + list(OURS).index(label)}"  # one colour a label on every panel
+                ax.plot(*zip(*points, strict=True), "s--", color=color, label=f"{label} (median)")
         ax.set_title(map_name)
         ax.set_xlabel("env steps")
         ax.set_ylim(-0.05, 1.05)
