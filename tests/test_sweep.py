@@ -56,18 +56,21 @@ def _trial_dirs(sweep_dir: Path) -> list[Path]:
 
 
 def _tune_recorded(sweep_dir: Path, trial: Path, index: int) -> bool:
-    """Whether Tune's experiment state on disk names the trial's checkpoint ``index``: the
-    checkpoint a resume goes back to. The state keeps each trial's checkpoint manager as a
-    hex-encoded pickle, whose path strings are plain UTF-8."""
-    name = f"{trial.name}/checkpoint_{index:06d}".encode()
+    """Whether Tune's experiment state on disk names a checkpoint of the trial from ``index``
+    on: where a resume goes back to. The state keeps each trial's checkpoint manager as a
+    hex-encoded pickle, whose path strings are plain UTF-8; the manager keeps only the latest
+    checkpoints, so an earlier one may already be gone from it."""
+    name = re.compile(rb"%s/checkpoint_(\d{6})" % re.escape(trial.name.encode()))
     for state in sweep_dir.glob("experiment_state-*.json"):
         try:
             trial_data = json.loads(state.read_text())["trial_data"]
         except (json.JSONDecodeError, KeyError):
             continue  # caught mid-write
         for _, trial_json in trial_data:
-            manager = json.loads(trial_json).get("checkpoint_manager", {})
-            if name in bytes.fromhex(manager.get("value", "")):
+            manager = bytes.fromhex(
+                json.loads(trial_json).get("checkpoint_manager", {}).get("value", "")
+            )
+            if any(int(i) >= index for i in name.findall(manager)):
                 return True
     return False
 
