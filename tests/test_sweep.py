@@ -214,7 +214,12 @@ def test_a_killed_driver_resumes_without_retraining_finished_trials(
         ({"num_samples": "4"}, "num_samples='4': expected int"),
         ({"search": {"td_lambda": {"uniform": [0.5, 1.5]}}}, "td_lambda=1.5: must be in [0, 1]"),
         ({"trials": [{"seed": 0, "run": "a"}]}, "trials[0].run: names a run dir, so the spec"),
-        ({"grid": GRID, "trials": [{"seed": 2}]}, "trials[0].seed: also in grid or search"),
+        ({"grid": GRID, "trials": [{"seed": 2}]}, "trials[0].seed: in grid too, so a list of"),
+        ({"grid": GRID, "trials": [{"seed": [5]}]}, "trials[0].seed: 5 is not in grid.seed"),
+        (
+            {"search": {"lr": {"uniform": [0, 1]}}, "trials": [{"lr": 1e-3}]},
+            "trials[0].lr: also in search",
+        ),
         ({"run_dirs": "q", "trials": [{"run": "x/{mapp}"}]}, "run 'x/{mapp}': no 'mapp'"),
         ({"run_dirs": "nowhere", "trials": [{"run": "x"}]}, "run_dirs: no directory"),
         ({"run_dirs": "q", "grid": GRID, "trials": [{"run": "x-{seed}"}]}, "share a run dir"),
@@ -285,6 +290,32 @@ def test_trials_run_at_every_grid_combination_in_the_spec_order(tmp_path: Path) 
     assert spec.varied == ["seed", "td_lambda", "algo", "lr"]
     assert spec.config(points[1]).lr == 1e-3 and spec.config(points[0]).lr != 1e-3
     assert spec.run_dirs == str(tmp_path / "queue")
+
+
+def test_a_trial_entry_narrows_a_grid_key_to_the_values_it_lists(tmp_path: Path) -> None:
+    """``seed: [0]`` in an entry: that trial at seed 0 only, in its place in the seed-major
+    order, with the grid's scalar value in its point (a baseline's first seed before the
+    others' last ones)."""
+    spec = parse_spec(
+        _spec(
+            tmp_path,
+            grid={"seed": [0, 1, 2], "td_lambda": [0.0, 0.5]},
+            trials=[{"algo": "qmix"}, {"algo": "vdn", "seed": [0], "td_lambda": [0.5, 0.0]}],
+        )
+    )
+    points = spec.points()
+    assert [(p["seed"], p["td_lambda"], p["algo"]) for p in points] == [
+        (0, 0.0, "qmix"),
+        (0, 0.0, "vdn"),
+        (0, 0.5, "qmix"),
+        (0, 0.5, "vdn"),
+        (1, 0.0, "qmix"),
+        (1, 0.5, "qmix"),
+        (2, 0.0, "qmix"),
+        (2, 0.5, "qmix"),
+    ]
+    assert list(points[1]) == ["seed", "td_lambda", "algo"]
+    assert spec.config(points[3]).td_lambda == 0.5 and spec.config(points[3]).algo == "vdn"
 
 
 def test_a_search_space_is_checked_at_its_ends(tmp_path: Path) -> None:

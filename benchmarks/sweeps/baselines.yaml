@@ -2,6 +2,8 @@
 # QPLEX, RODE with QPLEX as both its mixers, ROMA and HSD, beside our RODE (as its authors ran
 # it: the authors grid's runs), QMIX and VDN (the benchmark's and the vdn grid's runs) on the
 # same maps and seeds. Seed-major, so every method has seed 0 on every map before any has seed 1.
+# ROMA and HSD run seed 0 here (the issue: "seed 0 first, the other seeds as compute allows");
+# their seeds 1 and 2 are baselines_seeds.yaml, to run once this grid is done.
 # The choices each method runs with are its preset's (the official code's, baselines.md);
 # RODE's are written out as in the authors grid, whose runs these are.
 # benchmarks/README.md: run from the repo root with `rode sweep benchmarks/sweeps/baselines.yaml
@@ -22,8 +24,8 @@ grid:
 trials:
   - {algo: qplex, run: "baselines/baselines-qplex-{map}-s{seed}"}
   - {algo: rode, mixer: qplex, outlier_rule: authors, epsilon_reset_at_fit: true, run: "baselines/baselines-rode_qplex-{map}-s{seed}"}
-  - {algo: roma, run: "baselines/baselines-roma-{map}-s{seed}"}
-  - {algo: hsd, run: "baselines/baselines-hsd-{map}-s{seed}"}
+  - {algo: roma, seed: [0], run: "baselines/baselines-roma-{map}-s{seed}"}
+  - {algo: hsd, seed: [0], run: "baselines/baselines-hsd-{map}-s{seed}"}
   - {algo: rode, outlier_rule: authors, epsilon_reset_at_fit: true, run: "authors/authors-rode-{map}-s{seed}"}
   - {algo: qmix, run: "benchmark/benchmark-qmix-{map}-s{seed}"}
   - {algo: vdn, run: "vdn/vdn-vdn-{map}-s{seed}"}

@@ -3,7 +3,8 @@
 A spec is a YAML (or JSON) mapping; ``SweepSpec`` lists every key. ``base`` holds any
 ``rode train`` config keys (and ``map``); ``grid`` gives each key a list of values (every
 combination runs), ``trials`` a list of trials' own values, each run at every grid combination
-(for grids that are no product: a baseline beside its variants, a cell on one map only), and
+(for grids that are no product: a baseline beside its variants, a cell on one map only; a
+trial entry that gives a grid key a list runs only at those of its values), and
 ``search`` a distribution (``{uniform: [a, b]}``, ``{loguniform: [a, b]}`` or
 ``{choice: [...]}``) sampled ``num_samples`` times per grid point. Every key of the spec and
 every trial's config is checked here, before Ray starts, so a typo costs no trial.
@@ -84,11 +85,17 @@ class SweepSpec:
         return list(dict.fromkeys([*self.grid, *entries, *self.search]))
 
     def points(self) -> list[dict[str, Any]]:
-        """Every grid combination with every trial entry, the first grid key slowest: the
-        trials Tune runs, in this order (a partial pass of a seed-major grid has seed 0)."""
+        """Every grid combination with every trial entry that runs there, the first grid key
+        slowest: the trials Tune runs, in this order (a partial pass of a seed-major grid has
+        seed 0). An entry's list for a grid key narrows it (``seed: [0]``: seed 0 only)."""
         combos = itertools.product(*self.grid.values())
         grid = [dict(zip(self.grid, combo, strict=True)) for combo in combos]
-        return [{**combo, **entry} for combo in grid for entry in self.trials or [{}]]
+        return [
+            {**combo, **entry, **combo}  # the grid keys first, at their values
+            for combo in grid
+            for entry in self.trials or [{}]
+            if all(combo[k] in entry[k] for k in entry if k in combo)
+        ]
 
     @property
     def sweep_dir(self) -> str:
@@ -226,8 +233,14 @@ def _check_options(spec: SweepSpec) -> None:
         if key in spec.search:
             raise SpecError(f"{key}: both in grid and in search")
     for i, entry in enumerate(spec.trials):
-        if twice := [k for k in entry if k in spec.grid or k in spec.search]:
-            raise SpecError(f"trials[{i}].{twice[0]}: also in grid or search")
+        if twice := [k for k in entry if k in spec.search]:
+            raise SpecError(f"trials[{i}].{twice[0]}: also in search")
+        for key in (k for k in entry if k in spec.grid):
+            values = entry[key]
+            if not isinstance(values, list) or not values:
+                raise SpecError(f"trials[{i}].{key}: in grid too, so a list of its values")
+            if outside := [v for v in values if v not in spec.grid[key]]:
+                raise SpecError(f"trials[{i}].{key}: {outside[0]!r} is not in grid.{key}")
         if RUN_KEY in entry and spec.run_dirs is None:
             raise SpecError(f"trials[{i}].{RUN_KEY}: names a run dir, so the spec needs run_dirs")
     if spec.run_dirs is not None:
