@@ -68,6 +68,7 @@ class RodeNetworks(nn.Module):
                     config.qplex_heads,
                     config.qplex_kernels,
                     config.qplex_stop_gradient,
+                    config.qplex_weighted_head,
                 )
             return QMixer(
                 spec.n_agents,

@@ -5,6 +5,7 @@ QMIX's monotonic Q_tot is one IGM function class; QPLEX writes every Q_tot whose
 action is the agents' greedy actions, as a value plus a positively weighted advantage:
 
   transformation  w_i(s) = sum_h alpha_{h,i}(s) + 1e-10 > 0,  b_i(s) = c(s) / n
+                  (weighted heads: sum_h |g_h(s)| alpha_{h,i}(s) + 1e-10)
                   alpha_{h,i} = softmax_i(query_h(s) . key_h(u_i) / sqrt(d)),  u_i: agent i's
                   block of the state
                   Q'_i = w_i Q_i + b_i,  V'_i = w_i max Q_i + b_i,  A'_i = Q'_i - V'_i <= 0
@@ -16,7 +17,9 @@ lambda_i > 0, so Q_tot = sum_i V'_i, its maximum, exactly when every agent is gr
 official code computes the last form with the advantage detached, sg(A'_i), so the agents,
 the attention and c(s) learn through sum_i Q'_i alone (a Qatten mixer) and lambda through the
 advantage term alone; that produced the published numbers and is the default here
-(``qplex_stop_gradient``; false gives every term its gradient).
+(``qplex_stop_gradient``; false gives every term its gradient). The official SMAC config leaves
+the heads unweighted and its comment suggests weighting them (an MLP g(s) -> one weight a head)
+on MMM2 and 3s5z_vs_3s6z; that is ``qplex_weighted_head``.
 
 The mixer is told the choices (actions, or RODE's roles) as a ``Choices``: each agent's best
 value over what it could choose, and the joint choice one-hot that psi reads with the state.
@@ -77,6 +80,7 @@ class QPLEXMixer(nn.Module):
         heads: int = 4,
         kernels: int = 4,
         stop_gradient: bool = True,
+        weighted_head: bool = False,
     ) -> None:
         super().__init__()
         if not 0 < n_agents * agent_state_dim <= state_dim:
@@ -96,6 +100,13 @@ class QPLEXMixer(nn.Module):
             for _ in range(heads)
         )
         self.keys = nn.Linear(agent_state_dim, heads * embed_dim, bias=False)  # every head's
+        self.head_weights = (
+            nn.Sequential(
+                nn.Linear(state_dim, hypernet_dim), nn.ReLU(), nn.Linear(hypernet_dim, heads)
+            )
+            if weighted_head
+            else None
+        )
         self.c = nn.Sequential(nn.Linear(state_dim, embed_dim), nn.ReLU(), nn.Linear(embed_dim, 1))
         # Lambda: every kernel's upsilon_k(s), phi_k(s) and psi_k(s, a), one layer each.
         self.upsilon = nn.Linear(state_dim, kernels)
@@ -112,8 +123,11 @@ class QPLEXMixer(nn.Module):
         return (queries.unsqueeze(-2) * keys).sum(-1)
 
     def weights(self, state: torch.Tensor) -> torch.Tensor:
-        """w_i(s) = sum_h softmax_i(logit_{h,i} / sqrt(d)) + 1e-10 > 0, [..., n]."""
+        """w_i(s) = sum_h softmax_i(logit_{h,i} / sqrt(d)) + 1e-10 > 0, [..., n]; with
+        weighted heads each head's softmax is scaled by |g_h(s)| first."""
         alpha = torch.softmax(self.attention_logits(state) / math.sqrt(self.embed_dim), dim=-1)
+        if self.head_weights is not None:
+            alpha = alpha * self.head_weights(state).abs().unsqueeze(-1)
         return alpha.sum(-2) + 1e-10
 
     def lambdas(self, state: torch.Tensor, one_hot: torch.Tensor) -> torch.Tensor:

@@ -27,9 +27,21 @@ N, UNIT, C = 3, 2, 4
 STATE = N * UNIT + 3  # the agents' blocks, then something else
 
 
-def _mixer(seed: int, n_choices: int = C, stop_gradient: bool = True) -> QPLEXMixer:
+def _mixer(
+    seed: int, n_choices: int = C, stop_gradient: bool = True, weighted_head: bool = False
+) -> QPLEXMixer:
     torch.manual_seed(seed)
-    mixer = QPLEXMixer(N, STATE, UNIT, n_choices, embed_dim=8, hypernet_dim=16, heads=2, kernels=3)
+    mixer = QPLEXMixer(
+        N,
+        STATE,
+        UNIT,
+        n_choices,
+        embed_dim=8,
+        hypernet_dim=16,
+        heads=2,
+        kernels=3,
+        weighted_head=weighted_head,
+    )
     mixer.stop_gradient = stop_gradient
     with torch.no_grad():  # larger weights than the default init: sharper attention and lambda
         for p in mixer.parameters():
@@ -41,12 +53,14 @@ def test_parameter_count_is_the_official_mixers() -> None:
     """baselines.md section 5: n = 8, |A| = 14, S = 216, unit_dim 7 gives 89,957 parameters."""
     mixer = QPLEXMixer(8, 216, 7, 14)
     assert sum(p.numel() for p in mixer.parameters()) == 89_957
+    weighted = QPLEXMixer(8, 216, 7, 14, weighted_head=True)  # and 104,105 with weighted_head
+    assert sum(p.numel() for p in weighted.parameters()) == 104_105
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2, 3])
-def test_greedy_joint_action_is_the_agents_greedy_actions(seed: int) -> None:
+@pytest.mark.parametrize(("seed", "weighted_head"), [(0, False), (1, False), (2, True), (3, True)])
+def test_greedy_joint_action_is_the_agents_greedy_actions(seed: int, weighted_head: bool) -> None:
     """IGM: over every joint action within the masks, Q_tot peaks at the per-agent argmaxes."""
-    mixer = _mixer(seed)
+    mixer = _mixer(seed, weighted_head=weighted_head)
     gen = torch.Generator().manual_seed(seed)
     for _ in range(5):
         state = torch.randn(STATE, generator=gen) * 2
@@ -109,6 +123,21 @@ def test_a_hand_computed_case() -> None:
     torch.testing.assert_close(q_tot, torch.tensor(3.4375))
     logits = mixer.attention_logits(state)  # the regulariser's sum_h mean_i logit^2
     torch.testing.assert_close(logits.pow(2).mean(-1).sum(), torch.tensor(math.log(3.0) ** 2 / 2))
+
+
+def test_weighted_heads_scale_each_heads_attention_by_its_weight() -> None:
+    """w_i = sum_h |g_h(s)| alpha_{h,i} + 1e-10: with g(s) = (-2, 0.5) the first head counts
+    twice and the second half, so w = 2 alpha_1 + 0.5 alpha_2, and the weights stay positive."""
+    mixer = _mixer(13, weighted_head=True)
+    head_weights = cast(nn.Sequential, mixer.head_weights)
+    with torch.no_grad():
+        cast(nn.Linear, head_weights[2]).weight.zero_()
+        cast(nn.Linear, head_weights[2]).bias.copy_(torch.tensor([-2.0, 0.5]))
+    state = torch.randn(16, STATE, generator=torch.Generator().manual_seed(13))
+    alpha = torch.softmax(mixer.attention_logits(state) / math.sqrt(mixer.embed_dim), dim=-1)
+    expected = 2.0 * alpha[..., 0, :] + 0.5 * alpha[..., 1, :] + 1e-10
+    torch.testing.assert_close(mixer.weights(state), expected)
+    torch.testing.assert_close(_mixer(13).weights(state).sum(-1), torch.full((16,), 2.0))
 
 
 @pytest.mark.parametrize("stop_gradient", [True, False])
@@ -227,7 +256,10 @@ def test_qplex_learns_3m_above_random(tmp_path: Path) -> None:
 # -- checkpoints -------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("sets", [{"algo": "qplex"}, {"mixer": "qplex"}])
+@pytest.mark.parametrize(
+    "sets",
+    [{"algo": "qplex"}, {"mixer": "qplex"}, {"algo": "qplex", "qplex_weighted_head": "true"}],
+)
 def test_a_qplex_checkpoint_resumes_exactly(sets: dict[str, str], tmp_path: Path) -> None:
     """The mixers' parameters are in the networks' state dict: a restored learner gives the
     same losses and, after one more update on both, the same weights."""
@@ -236,5 +268,7 @@ def test_a_qplex_checkpoint_resumes_exactly(sets: dict[str, str], tmp_path: Path
     if learner.config.uses_roles:
         assert learner.maybe_fit_roles(learner.config.clustering_start_steps)
     learner.update(batch, 0)
-    assert any(k.startswith("mixer.psi") for k in learner.networks.state_dict())
+    keys = learner.networks.state_dict()
+    assert any(k.startswith("mixer.psi") for k in keys)
+    assert any(k.startswith("mixer.head_weights") for k in keys) == ("qplex_weighted_head" in sets)
     assert_resumes_exactly(learner, batch, 0, tmp_path / "ckpt")
