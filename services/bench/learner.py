@@ -1,4 +1,5 @@
-"""``rode bench learner``: one full RODE learner update, fused versus a per-timestep loop.
+"""``rode bench learner``: one full learner update (RODE's, or ``--set algo=...``'s), fused
+versus a per-timestep loop.
 
 The loop variant is the same update run the way the authors' code runs it (``LoopUnroll``):
 both GRU encoders (and their targets) stepped one timestep at a time with GRUCell math over the
@@ -55,7 +56,10 @@ class LoopUnroll(PaddedUnroll):
     def action_values(
         self, nets: RodeNetworks, h: torch.Tensor, roles: torch.Tensor
     ) -> torch.Tensor:
-        """Q over all actions under every role head [..., K, A], then the stored role's row."""
+        """Q over all actions under every role head [..., K, A], then the stored role's row
+        (ROMA's utility has no heads: its one is computed as the others compute it)."""
+        if nets.roma is not None:
+            return super().action_values(nets, h, roles)
         per_role = torch.stack(
             [
                 nets.role_policies(h, torch.full_like(roles, j), nets.action_repr)
@@ -73,7 +77,8 @@ def synthetic_batch(
     """Episodes with random contents, ``lengths`` (cycled over the batch; default all ``t``)
     steps long and padded to ``t``; roles constant within blocks of c steps."""
     g = torch.Generator().manual_seed(seed)
-    n, a, k, c = spec.n_agents, spec.n_actions, config.max_roles, config.role_interval
+    n, a, c = spec.n_agents, spec.n_actions, config.role_interval
+    k = config.max_roles if config.has_high_level else 1  # one role: the algos without roles
     block_roles = torch.randint(0, k, (batch, -(-(t + 1) // c), n), generator=g)
     cycle = lengths or [t]
     ends = torch.tensor([cycle[i % len(cycle)] for i in range(batch)])
@@ -93,7 +98,10 @@ def synthetic_batch(
 
 
 def phase_two(learner: Learner, spec: EnvSpec, config: Config) -> None:
-    """Role spaces fitted (encoder frozen): the update that runs for most of training."""
+    """Role spaces fitted (encoder frozen): the update that runs for most of RODE's training
+    (the other algorithms fit none)."""
+    if not config.uses_roles:
+        return
     rng = np.random.default_rng(0)
     labels = rng.integers(0, config.max_roles, spec.n_actions)
     labels[: config.max_roles] = np.arange(config.max_roles)
@@ -179,7 +187,7 @@ def bench_learner(
         "T": t,
         "batch": batch,
         "filled": round(float(b.filled.mean()), 4),
-        "roles": config.max_roles,
+        "roles": config.max_roles if config.has_high_level else 1,
         "threads": torch.get_num_threads(),
         "device": str(on),
         "gru": "fused" if on.type == "cpu" and fused_gru.extension() is not None else "nn.GRU",
@@ -201,7 +209,11 @@ def bench_learner(
 
 
 def _loss_difference(learners: list[Learner], b: Batch) -> float:
-    """The largest |loss - first loss| on the same weights: the variants compute one update."""
+    """The largest |loss - first loss| on the same weights: the variants compute one update
+    (each from the same seed, so ROMA samples the same roles)."""
+    losses = []
     with torch.no_grad():
-        losses = [float(learner.td_losses(b, 0)[0]) for learner in learners]
+        for learner in learners:
+            torch.manual_seed(0)
+            losses.append(float(learner.td_losses(b, 0)[0]))
     return max(abs(x - losses[0]) for x in losses)

@@ -19,7 +19,9 @@ SYNTHETIC_T = 150
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="benchmarks that print JSON")
     kinds = p.add_subparsers(dest="kind", required=True)
-    learner = kinds.add_parser("learner", help="time one RODE learner update, fused vs loop")
+    learner = kinds.add_parser(
+        "learner", help="time one learner update (RODE, or --set algo=...), fused vs loop"
+    )
     learner.add_argument("--map", help="take shapes from this map instead of the options below")
     learner.add_argument("--agents", type=int, default=8)
     learner.add_argument("--actions", type=int, default=14)
@@ -96,7 +98,12 @@ def run_learner(args: argparse.Namespace) -> int:
             t = spec.episode_limit if args.t is None else args.t
         else:
             t = SYNTHETIC_T if args.t is None else args.t
-            spec = EnvSpec("synthetic", args.agents, args.obs, args.state, args.actions, t)
+            # The state's head is n agent blocks, as on skirmish (QPLEX's keys and HSD's decoder
+            # read them).
+            blocks = {"agent_state_dim": args.state // args.agents}
+            spec = EnvSpec(
+                "synthetic", args.agents, args.obs, args.state, args.actions, t, **blocks
+            )
             sets = {"n_roles": args.roles, **parse_sets(args.sets)}
             config = build_config("synthetic", {}, sets=sets)
     except (ConfigError, UnknownEnvError) as exc:
