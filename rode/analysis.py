@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from rode.config import Ablation, Algo, OutlierRule
+from rode.config import Ablation, Algo, Mixer, OutlierRule
 
 TARGET_PREFIXES = ("attack:", "heal:")
 
@@ -114,8 +114,9 @@ def role_shares(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def curve_labels(runs: Sequence[dict[str, Any]]) -> list[str]:
-    """The curve each run (a run.json dict) belongs to within its map: the algorithm, plus
-    the ablation when there is one, the outlier rule when it is not the paper's,
+    """The curve each run (a run.json dict) belongs to within its map: the algorithm (RODE's
+    with ``+<mixer>`` when its mixers are not QMIX's), plus the ablation when there is one,
+    the outlier rule when it is not the paper's,
     ``c=<role_interval>`` when the role-based runs of that map use different intervals
     (QMIX and VDN have no roles, so no c), and ``TD(lambda)`` when the targets are not 1-step."""
     intervals: dict[str, set[int]] = defaultdict(set)
@@ -125,6 +126,9 @@ def curve_labels(runs: Sequence[dict[str, Any]]) -> list[str]:
     labels = []
     for run in runs:
         label = run["algo"]
+        mixer = run["config"].get("mixer", Mixer.QMIX)
+        if run["algo"] == Algo.RODE and mixer != Mixer.QMIX:
+            label += f"+{mixer}"
         if run.get("ablation", Ablation.NONE) != Ablation.NONE:
             label += f"/{run['ablation']}"
         rule = run["config"].get("outlier_rule", OutlierRule.PAPER)

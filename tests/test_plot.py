@@ -177,6 +177,8 @@ def test_curve_labels() -> None:
         run_info("g", map="3m", config={"role_interval": 5, "outlier_rule": "grow_k"}),
         run_info("h", map="3m", algo="qmix", config={"td_lambda": 0.3}),
         run_info("i", map="3m", config={"role_interval": 5, "td_lambda": 0.0}),
+        run_info("j", map="3m", config={"role_interval": 5, "mixer": "qplex"}),
+        run_info("k", map="3m", config={"role_interval": 5, "mixer": "qmix"}),
     ]
     assert curve_labels(runs) == [
         "rode c=5",
@@ -187,6 +189,8 @@ def test_curve_labels() -> None:
         "vdn",
         "rode grow_k c=5",
         "qmix TD(0.3)",
+        "rode c=5",
+        "rode+qplex c=5",  # not with RODE's QMIX runs
         "rode c=5",
     ]
 
