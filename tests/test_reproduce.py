@@ -92,7 +92,9 @@ def test_grids_share_the_benchmark_runs_as_their_baseline() -> None:
 DONE, NEW, LOCKED = "toy/toy-done-s0", "toy/toy-new-s2", "toy/toy-locked-s3"
 PART = "toy/toy-part-s1"
 BUDGET = 400  # of the finished and the new run
-DEADLINE_S = 60  # the first session's: Tune and two trials take half of it to start on 2 cores
+# The first session's deadline: Tune and two trials take half of it to start on 2 cores, and
+# longer beside other work, so a session that left the runs short of it gets a longer one.
+DEADLINES_S = (60, 120, 240)
 
 
 def _rows(run_dir: Path) -> list[dict[str, Any]]:
@@ -131,10 +133,12 @@ def test_a_grid_over_committed_run_dirs_continues_where_each_run_stands(
     The part-way run's budget is set past where the deadline left it, so the test ends."""
     queue = tmp_path / "queue"
     done = {"seed": 0, "run": DONE}
-    first = _grid(
-        tmp_path, [done, {"seed": 1, "steps": 10**7, "run": PART}], time_budget_s=DEADLINE_S
-    )
-    run_sweep(first, quiet=True)
+    for deadline in DEADLINES_S:
+        trials = [done, {"seed": 1, "steps": 10**7, "run": PART}]
+        run_sweep(_grid(tmp_path, trials, time_budget_s=deadline), quiet=True)
+        finished = [row["env_steps"] for row in _rows(queue / DONE)][-1:] == [BUDGET]
+        if finished and kept_steps(queue / PART):
+            break
     stopped = kept_steps(queue / PART)
     assert stopped is not None and 0 < stopped < 10**7, "the deadline left no checkpoint"
     assert all(row["env_steps"] <= stopped for row in _rows(queue / PART))
@@ -156,7 +160,7 @@ def test_a_grid_over_committed_run_dirs_continues_where_each_run_stands(
     assert resumed[: len(part_rows)] == part_rows
     after = resumed[len(part_rows)]["env_steps"]
     with capsys.disabled():
-        print(f"part-way run: stopped at {stopped}, first row after resume at {after}")
+        print(f"part-way run: stopped at {stopped} ({deadline} s deadline), resumed at {after}")
     assert stopped < after <= stopped + TINY["log_interval"]
     assert resumed[-1]["env_steps"] == stopped + 400 and not (queue / PART / RESUME).exists()
     assert [v["metadata"]["env_steps"] for v in registry.list("toy-part-s1")] == [stopped + 400]
