@@ -291,6 +291,11 @@ class AlgoConfig:
             return self.hsd_skills
         return self.n_roles or AUTO_MAX_ROLES
 
+    @property
+    def role_heads(self) -> int:
+        """Role (HSD: skill) heads the networks hold: one where there is no second level."""
+        return self.max_roles if self.has_high_level else 1
+
     def validate(self) -> Self:
         _check_positive(
             self,

@@ -43,7 +43,7 @@ class RodeNetworks(nn.Module):
             + spec.n_agents * config.agent_id_input
         )
         h, d = config.hidden_dim, config.action_repr_dim
-        self.n_roles = config.max_roles if config.has_high_level else 1
+        self.n_roles = config.role_heads
         self.uses_roles = config.has_high_level  # a role (HSD: skill) encoder and selector
         self.policy_encoder = TrajectoryEncoder(self.input_dim, h)
         self.roma: Roma | None = None

@@ -77,8 +77,7 @@ def synthetic_batch(
     """Episodes with random contents, ``lengths`` (cycled over the batch; default all ``t``)
     steps long and padded to ``t``; roles constant within blocks of c steps."""
     g = torch.Generator().manual_seed(seed)
-    n, a, c = spec.n_agents, spec.n_actions, config.role_interval
-    k = config.max_roles if config.has_high_level else 1  # one role: the algos without roles
+    n, a, k, c = spec.n_agents, spec.n_actions, config.role_heads, config.role_interval
     block_roles = torch.randint(0, k, (batch, -(-(t + 1) // c), n), generator=g)
     cycle = lengths or [t]
     ends = torch.tensor([cycle[i % len(cycle)] for i in range(batch)])
@@ -187,7 +186,7 @@ def bench_learner(
         "T": t,
         "batch": batch,
         "filled": round(float(b.filled.mean()), 4),
-        "roles": config.max_roles if config.has_high_level else 1,
+        "roles": config.role_heads,
         "threads": torch.get_num_threads(),
         "device": str(on),
         "gru": "fused" if on.type == "cpu" and fused_gru.extension() is not None else "nn.GRU",
