@@ -160,13 +160,15 @@ class AlgoConfig:
     # QPLEX's mixer (baselines.md 1.5, the official SMAC config): attention heads of the
     # transform, kernels of the lambda network, the weight of the attention-logit regulariser,
     # the official code's stop-gradient on A' (false: the paper's Eq. 11 with gradients
-    # through every term), and a learnt weight a head (the config's weighted_head: off there,
-    # its comment suggesting it on for MMM2 and 3s5z_vs_3s6z).
+    # through every term), a learnt weight a head (the config's weighted_head: off there,
+    # its comment suggesting it on for MMM2 and 3s5z_vs_3s6z), and keys that read each
+    # agent's chosen value beside its state block (nonlinear: off there, on for MMM2).
     qplex_heads: int = 4
     qplex_kernels: int = 4
     qplex_attention_reg: float = 0.001
     qplex_stop_gradient: bool = True
     qplex_weighted_head: bool = False
+    qplex_nonlinear: bool = False
     # ROMA (baselines.md 2.5, the official SMAC config; rode/roma.py): the role's size and the
     # hidden size of its small networks, the variance floor, the weights of the entropy and KL
     # halves of the identifiability term and of the specialisation term, whose weight steps on

@@ -8,7 +8,7 @@ Read top to bottom, the update is the paper's section 2:
   4. one RMSprop step over everything but the forward model, which has its own.
 QPLEX (``--algo qplex``, or RODE's ``mixer: qplex``) is a mixer like the others; it also reads
 each agent's best value and the joint choice (``rode.mixer.mix``), and adds its attention
-regulariser to the loss (``attention_penalties``). ROMA (``--algo roma``) is QMIX whose Q-heads
+regulariser to the loss (``attention_penalty``). ROMA (``--algo roma``) is QMIX whose Q-heads
 read a role sampled every step; its two regularisers (rode/roma.py) join the loss the same way.
 HSD (``--algo hsd``) is the role level over skills plus an independent low level: step 2 with
 a per-agent reward (``agent_reward``) and no mixer, and its decoder's loss joins the rest.
@@ -164,8 +164,9 @@ def action_td_loss(
     config: Config,
     unroll: Unroll,
     agent_reward: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Eq. 6 with double Q, and the mean Q of the taken actions (to log).
+) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+    """Eq. 6 with double Q, the mean Q of the taken actions (to log) and QPLEX's attention
+    penalty on this mix ({} for other mixers).
 
     y = r + gamma * Qbar_tot(s', argmax_{a' in A_role' & avail} Q(tau', a')): the online
     networks pick a', the target networks value it, and the max is over the action space of the
@@ -222,7 +223,11 @@ def action_td_loss(
     )
     filled = steps(b.filled)
     exists = filled if agent_reward is None else filled[:, None] * steps(b.alive)
-    return masked_mean((q_tot - y).pow(2), exists), masked_mean(q_taken.mean(-1), filled)
+    return (
+        masked_mean((q_tot - y).pow(2), exists),
+        masked_mean(q_taken.mean(-1), filled),
+        attention_penalty("attention_reg", nets.mixer, q_taken, steps(b.state), filled, config),
+    )
 
 
 # -- 3. role TD (Eq. 4) -----------------------------------------------------------------------
@@ -243,8 +248,9 @@ def role_td_loss(
     h_role: torch.Tensor,
     h_role_target: torch.Tensor,
     config: Config,
-) -> torch.Tensor:
-    """Eq. 4 on blocks of c steps, starting at t = 0, c, 2c, ...; double Q over roles.
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Eq. 4 on blocks of c steps, starting at t = 0, c, 2c, ...; double Q over roles. With
+    QPLEX's attention penalty on this mix ({} for other mixers).
 
     y = sum_{t'<c} r_{t+t'} + gamma * Qbar^beta_tot(s_{t+c}, argmax_rho' Q^beta(tau_{t+c}, rho')),
     or with ``role_return`` smdp the discounted sum and gamma^c. A dead agent's role is no
@@ -289,50 +295,40 @@ def role_td_loss(
         y = ret + discount * (1 - ended) * v_next
     # QPLEX: the best role among those the agent chose from; heads without a role are never
     # chosen, so a mixer sized for the most roles gives the values of one sized for these.
+    state = b.state[:, starts]
     q_tot = mix(
         nets.role_mixer,
         q_taken,
-        b.state[:, starts],
+        state,
         lambda: joint_choices(
             q_start, roles, nets.allowed_roles(b.avail[:, starts]), drop=stale | dead
         ),
     )
-    return masked_mean((q_tot - y).pow(2), valid)
+    penalty = attention_penalty(
+        "role_attention_reg", nets.role_mixer, q_taken, state, valid, config
+    )
+    return masked_mean((q_tot - y).pow(2), valid), penalty
 
 
 # -- QPLEX's attention regulariser (baselines.md 1.3) -----------------------------------------
 
 
-def attention_logit_penalty(
-    mixer: QPLEXMixer, state: torch.Tensor, exists: torch.Tensor
-) -> torch.Tensor:
-    """sum_h mean_i (query_h(s) . key_h(u_i))^2 over the steps that exist: the official code
-    keeps the raw attention logits small, so the softmax over agents does not saturate."""
-    logits = mixer.attention_logits(state)  # [..., heads, n]
-    return masked_mean(logits.pow(2).mean(-1).sum(-1), exists)
-
-
-def attention_penalties(
-    nets: RodeNetworks, b: Batch, config: Config
-) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-    """``qplex_attention_reg`` times the penalty of each QPLEX mixer, on the states it mixes
-    in: the action level's (every step) and the role level's (the role blocks' starts), each
-    {} where that level's mixer is not QPLEX. Apart, since each joins its own level's loss."""
-    t, c = b.max_t, config.role_interval
-
-    def penalty(
-        key: str, mixer: torch.nn.Module, state: torch.Tensor, exists: torch.Tensor
-    ) -> dict[str, torch.Tensor]:
-        if not isinstance(mixer, QPLEXMixer):
-            return {}
-        return {key: config.qplex_attention_reg * attention_logit_penalty(mixer, state, exists)}
-
-    action = penalty("attention_reg", nets.mixer, b.state[:, :t], b.filled)
-    if not nets.uses_roles:
-        return action, {}
-    return action, penalty(
-        "role_attention_reg", nets.role_mixer, b.state[:, :t:c], b.filled[:, ::c]
-    )
+def attention_penalty(
+    key: str,
+    mixer: torch.nn.Module,
+    q: torch.Tensor,
+    state: torch.Tensor,
+    exists: torch.Tensor,
+    config: Config,
+) -> dict[str, torch.Tensor]:
+    """{key: qplex_attention_reg * sum_h mean_i (query_h(s) . key_h(u_i))^2} over the steps
+    that exist, of the mix of chosen values q in ``state``; {} unless ``mixer`` is QPLEX. The
+    official code keeps the raw attention logits small, so the softmax over agents does not
+    saturate; it penalises the online mix's logits, as here."""
+    if not isinstance(mixer, QPLEXMixer):
+        return {}
+    logits = mixer.attention_logits(state, q)  # [..., heads, n]
+    return {key: config.qplex_attention_reg * masked_mean(logits.pow(2).mean(-1).sum(-1), exists)}
 
 
 def check_env_supports(config: Config, spec: EnvSpec) -> None:
@@ -549,20 +545,18 @@ class Learner:
             agent_reward, hsd_losses, hsd_logged = low_level_rewards(
                 nets.skill_decoder, b, cfg, env_steps
             )
-        td_loss, q_taken = action_td_loss(
+        td_loss, q_taken, penalties = action_td_loss(
             nets, target, b, p, h, h_target, cfg, self.unroll, agent_reward
         )
-        penalties, role_penalties = attention_penalties(nets, b, cfg)
         penalties |= hsd_losses
         if nets.roma is not None and h.roma is not None:
             penalties |= regularisers(nets.roma, x, h.roma, cfg, env_steps)
-        logged = {"td_loss": td_loss, "q_taken_mean": q_taken, **penalties, **role_penalties}
-        logged |= hsd_logged
+        logged = {"td_loss": td_loss, "q_taken_mean": q_taken, **penalties, **hsd_logged}
         loss = td_loss + sum(penalties.values()) if penalties else td_loss
         if h.role is None or h_target.role is None:  # QMIX/VDN/QPLEX: no roles, no role TD
             return loss, None, logged
-        logged["role_td_loss"] = role_td_loss(nets, target, b, p, h.role, h_target.role, cfg)
-        role_loss = logged["role_td_loss"]
+        role_loss, role_penalties = role_td_loss(nets, target, b, p, h.role, h_target.role, cfg)
+        logged |= {"role_td_loss": role_loss, **role_penalties}
         return (
             loss,
             role_loss + sum(role_penalties.values()) if role_penalties else role_loss,

@@ -69,6 +69,7 @@ class RodeNetworks(nn.Module):
                     config.qplex_kernels,
                     config.qplex_stop_gradient,
                     config.qplex_weighted_head,
+                    config.qplex_nonlinear,
                 )
             return QMixer(
                 spec.n_agents,

@@ -19,7 +19,10 @@ the attention and c(s) learn through sum_i Q'_i alone (a Qatten mixer) and lambd
 advantage term alone; that produced the published numbers and is the default here
 (``qplex_stop_gradient``; false gives every term its gradient). The official SMAC config leaves
 the heads unweighted and its comment suggests weighting them (an MLP g(s) -> one weight a head)
-on MMM2 and 3s5z_vs_3s6z; that is ``qplex_weighted_head``.
+on MMM2 and 3s5z_vs_3s6z; that is ``qplex_weighted_head``. Its MMM2 config also sets
+``nonlinear``: each key reads [u_i, Q_i], so the weights depend on the chosen values and Q_tot
+is no longer linear in them (``qplex_nonlinear``; V'_i then moves with the joint action, so
+IGM is no longer guaranteed, as in the official code).
 
 The mixer is told the choices (actions, or RODE's roles) as a ``Choices``: each agent's best
 value over what it could choose, and the joint choice one-hot that psi reads with the state.
@@ -66,7 +69,7 @@ class QPLEXMixer(nn.Module):
     Sizes follow the official SMAC config: ``embed_dim`` (32) is the query/key size and c's
     hidden layer, ``hypernet_dim`` (64) the queries' hidden layer; each lambda kernel's three
     maps are single linear layers. The state's first n * agent_state_dim entries are the
-    agents' blocks u_i the keys read.
+    agents' blocks u_i the keys read (with ``nonlinear``, [u_i, Q_i]).
     """
 
     def __init__(
@@ -81,6 +84,7 @@ class QPLEXMixer(nn.Module):
         kernels: int = 4,
         stop_gradient: bool = True,
         weighted_head: bool = False,
+        nonlinear: bool = False,
     ) -> None:
         super().__init__()
         if not 0 < n_agents * agent_state_dim <= state_dim:
@@ -90,6 +94,7 @@ class QPLEXMixer(nn.Module):
             )
         self.n_agents, self.agent_state_dim, self.embed_dim = n_agents, agent_state_dim, embed_dim
         self.heads, self.kernels, self.stop_gradient = heads, kernels, stop_gradient
+        self.nonlinear = nonlinear
         # Transformation: attention weights w_i(s) and the bias c(s).
         self.queries = nn.ModuleList(
             nn.Sequential(
@@ -99,7 +104,8 @@ class QPLEXMixer(nn.Module):
             )
             for _ in range(heads)
         )
-        self.keys = nn.Linear(agent_state_dim, heads * embed_dim, bias=False)  # every head's
+        key_dim = agent_state_dim + int(nonlinear)
+        self.keys = nn.Linear(key_dim, heads * embed_dim, bias=False)  # every head's
         self.head_weights = (
             nn.Sequential(
                 nn.Linear(state_dim, hypernet_dim), nn.ReLU(), nn.Linear(hypernet_dim, heads)
@@ -113,19 +119,22 @@ class QPLEXMixer(nn.Module):
         self.phi = nn.Linear(state_dim, kernels * n_agents)
         self.psi = nn.Linear(state_dim + n_agents * n_choices, kernels * n_agents)
 
-    def attention_logits(self, state: torch.Tensor) -> torch.Tensor:
+    def attention_logits(self, state: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         """query_h(s) . key_h(u_i) [..., heads, n], before the 1/sqrt(d) scale (the official
-        regulariser penalises these)."""
+        regulariser penalises these); the chosen values q [..., n] join u_i if nonlinear."""
         n, d = self.n_agents, self.agent_state_dim
         units = state[..., : n * d].unflatten(-1, (n, d))  # u_i [..., n, d]
+        if self.nonlinear:
+            units = torch.cat([units, q.unsqueeze(-1)], -1)
         keys = self.keys(units).unflatten(-1, (self.heads, self.embed_dim)).transpose(-2, -3)
         queries = torch.stack([query(state) for query in self.queries], dim=-2)  # [..., H, E]
         return (queries.unsqueeze(-2) * keys).sum(-1)
 
-    def weights(self, state: torch.Tensor) -> torch.Tensor:
+    def weights(self, state: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         """w_i(s) = sum_h softmax_i(logit_{h,i} / sqrt(d)) + 1e-10 > 0, [..., n]; with
         weighted heads each head's softmax is scaled by |g_h(s)| first."""
-        alpha = torch.softmax(self.attention_logits(state) / math.sqrt(self.embed_dim), dim=-1)
+        logits = self.attention_logits(state, q)
+        alpha = torch.softmax(logits / math.sqrt(self.embed_dim), dim=-1)
         if self.head_weights is not None:
             alpha = alpha * self.head_weights(state).abs().unsqueeze(-1)
         return alpha.sum(-2) + 1e-10
@@ -140,7 +149,7 @@ class QPLEXMixer(nn.Module):
 
     def forward(self, q: torch.Tensor, state: torch.Tensor, choices: Choices) -> torch.Tensor:
         """Q_tot = sum_i Q'_i + sum_i (lambda_i - 1) A'_i, with sg(A'_i) by default, [...]."""
-        w = self.weights(state)
+        w = self.weights(state, q)
         b = self.c(state) / self.n_agents  # b_i(s) = c(s) / n, the same for every agent
         q_prime = w * q + b  # Q'_i
         advantage = w * (q - choices.q_max)  # A'_i = Q'_i - V'_i

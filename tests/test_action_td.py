@@ -82,7 +82,7 @@ def test_action_td_on_filled_steps_equals_the_per_step_loop(
     h, h_tgt = hidden(), hidden()
     p = unroll.packing(b)
     with torch.no_grad():
-        td, _ = action_td_loss(
+        td, _, _ = action_td_loss(
             learner.networks,
             learner.target,
             b,

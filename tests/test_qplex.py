@@ -55,6 +55,8 @@ def test_parameter_count_is_the_official_mixers() -> None:
     assert sum(p.numel() for p in mixer.parameters()) == 89_957
     weighted = QPLEXMixer(8, 216, 7, 14, weighted_head=True)  # and 104,105 with weighted_head
     assert sum(p.numel() for p in weighted.parameters()) == 104_105
+    nonlinear = QPLEXMixer(8, 216, 7, 14, nonlinear=True)  # each head's key reads Q_i too
+    assert sum(p.numel() for p in nonlinear.parameters()) == 89_957 + 4 * 32
 
 
 @pytest.mark.parametrize(("seed", "weighted_head"), [(0, False), (1, False), (2, True), (3, True)])
@@ -89,7 +91,7 @@ def test_lambda_is_positive_and_q_tot_is_the_dueling_sum() -> None:
     q = q_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
     lam = mixer.lambdas(state, choices.one_hot)
     assert (lam > 0).all()
-    w, b = mixer.weights(state), mixer.c(state) / N
+    w, b = mixer.weights(state, q), mixer.c(state) / N
     assert (w > 0).all()
     v_prime, a_prime = w * choices.q_max + b, w * (q - choices.q_max)
     assert (a_prime <= 0).all()
@@ -117,11 +119,11 @@ def test_a_hand_computed_case() -> None:
         mixer.upsilon.bias.fill_(3.0)
     state = torch.tensor([1.0, 0.0])
     choices = Choices(torch.tensor([3.0, -1.0]), torch.tensor([[1.0, 0.0], [0.0, 1.0]]))
-    torch.testing.assert_close(mixer.weights(state), torch.tensor([0.75, 0.25]))
+    q = torch.tensor([2.0, -1.0])
+    torch.testing.assert_close(mixer.weights(state, q), torch.tensor([0.75, 0.25]))
     torch.testing.assert_close(mixer.lambdas(state, choices.one_hot), torch.tensor([0.75, 0.75]))
-    q_tot = mixer(torch.tensor([2.0, -1.0]), state, choices)
-    torch.testing.assert_close(q_tot, torch.tensor(3.4375))
-    logits = mixer.attention_logits(state)  # the regulariser's sum_h mean_i logit^2
+    torch.testing.assert_close(mixer(q, state, choices), torch.tensor(3.4375))
+    logits = mixer.attention_logits(state, q)  # the regulariser's sum_h mean_i logit^2
     torch.testing.assert_close(logits.pow(2).mean(-1).sum(), torch.tensor(math.log(3.0) ** 2 / 2))
 
 
@@ -133,11 +135,43 @@ def test_weighted_heads_scale_each_heads_attention_by_its_weight() -> None:
     with torch.no_grad():
         cast(nn.Linear, head_weights[2]).weight.zero_()
         cast(nn.Linear, head_weights[2]).bias.copy_(torch.tensor([-2.0, 0.5]))
-    state = torch.randn(16, STATE, generator=torch.Generator().manual_seed(13))
-    alpha = torch.softmax(mixer.attention_logits(state) / math.sqrt(mixer.embed_dim), dim=-1)
+    gen = torch.Generator().manual_seed(13)
+    state, q = torch.randn(16, STATE, generator=gen), torch.randn(16, N, generator=gen)
+    alpha = torch.softmax(mixer.attention_logits(state, q) / math.sqrt(mixer.embed_dim), dim=-1)
     expected = 2.0 * alpha[..., 0, :] + 0.5 * alpha[..., 1, :] + 1e-10
-    torch.testing.assert_close(mixer.weights(state), expected)
-    torch.testing.assert_close(_mixer(13).weights(state).sum(-1), torch.full((16,), 2.0))
+    torch.testing.assert_close(mixer.weights(state, q), expected)
+    torch.testing.assert_close(_mixer(13).weights(state, q).sum(-1), torch.full((16,), 2.0))
+
+
+def test_nonlinear_keys_read_each_agents_chosen_value() -> None:
+    """nonlinear: key_h([u_i, Q_i]). With the keys' Q_i column at zero the mixer is the linear
+    one; set, each logit moves by (query_h . k_h) Q_i, and Q_tot's gradient in Q_i is no longer
+    w_i alone, since the weights depend on the values."""
+    linear = _mixer(17)
+    nonlinear = QPLEXMixer(
+        N, STATE, UNIT, C, embed_dim=8, hypernet_dim=16, heads=2, kernels=3, nonlinear=True
+    )
+    state_dict = linear.state_dict()
+    q_column = torch.zeros(len(state_dict["keys.weight"]), 1)
+    state_dict["keys.weight"] = torch.cat([state_dict["keys.weight"], q_column], 1)
+    nonlinear.load_state_dict(state_dict)
+    gen = torch.Generator().manual_seed(17)
+    state, q_all = torch.randn(32, STATE, generator=gen), torch.randn(32, N, C, generator=gen)
+    action = torch.randint(0, C, (32, N), generator=gen)
+    choices = joint_choices(q_all, action, torch.ones(32, N, C, dtype=torch.bool))
+    q = q_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+    torch.testing.assert_close(nonlinear(q, state, choices), linear(q, state, choices))
+
+    with torch.no_grad():
+        nonlinear.keys.weight[:, -1] = torch.randn(2 * 8, generator=gen)
+        k_q = nonlinear.keys.weight[:, -1].view(2, 8)  # [heads, embed]
+        queries = torch.stack([query(state) for query in nonlinear.queries], dim=-2)
+        moved = (queries * k_q).sum(-1).unsqueeze(-1) * q.unsqueeze(-2)  # [B, heads, n]
+    expected = linear.attention_logits(state, q) + moved
+    torch.testing.assert_close(nonlinear.attention_logits(state, q), expected)
+    q = q.requires_grad_(True)
+    (grad_q,) = torch.autograd.grad(nonlinear(q, state, choices).sum(), q)
+    assert not torch.allclose(grad_q, nonlinear.weights(state, q).detach())
 
 
 @pytest.mark.parametrize("stop_gradient", [True, False])
@@ -154,13 +188,13 @@ def test_gradients_stop_where_the_official_code_stops_them(stop_gradient: bool) 
     q = q_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
     (grad_q,) = torch.autograd.grad(mixer(q, state, choices).sum(), q, retain_graph=True)
     with torch.no_grad():
-        w, lam = mixer.weights(state), mixer.lambdas(state, choices.one_hot)
+        w, lam = mixer.weights(state, q), mixer.lambdas(state, choices.one_hot)
     torch.testing.assert_close(grad_q, w if stop_gradient else lam * w)
 
     transform = [*mixer.queries.parameters(), *mixer.keys.parameters(), *mixer.c.parameters()]
     lambda_net = [*mixer.upsilon.parameters(), *mixer.phi.parameters(), *mixer.psi.parameters()]
     grads = torch.autograd.grad(mixer(q.detach(), state, choices).sum(), transform + lambda_net)
-    q_prime_sum = (mixer.weights(state) * q.detach() + mixer.c(state) / N).sum()
+    q_prime_sum = (mixer.weights(state, q) * q.detach() + mixer.c(state) / N).sum()
     through_q_prime = torch.autograd.grad(q_prime_sum, transform)
     same = [torch.allclose(g, ref) for g, ref in zip(grads, through_q_prime, strict=False)]
     assert all(same) if stop_gradient else not all(same)  # sg: the advantage misses them
@@ -258,7 +292,12 @@ def test_qplex_learns_3m_above_random(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     "sets",
-    [{"algo": "qplex"}, {"mixer": "qplex"}, {"algo": "qplex", "qplex_weighted_head": "true"}],
+    [
+        {"algo": "qplex"},
+        {"mixer": "qplex"},
+        {"algo": "qplex", "qplex_weighted_head": "true"},
+        {"mixer": "qplex", "qplex_nonlinear": "true"},
+    ],
 )
 def test_a_qplex_checkpoint_resumes_exactly(sets: dict[str, str], tmp_path: Path) -> None:
     """The mixers' parameters are in the networks' state dict: a restored learner gives the

@@ -193,7 +193,8 @@ def test_dead_agents_roles_do_not_enter_the_role_td() -> None:
     def loss(hidden: torch.Tensor) -> float:
         with torch.no_grad():
             nets, target = learner.networks, learner.target
-            return role_td_loss(nets, target, batch, p, hidden, hidden, learner.config).item()
+            td, _ = role_td_loss(nets, target, batch, p, hidden, hidden, learner.config)
+            return td.item()
 
     base = loss(h)
     other = h.clone()
