@@ -179,6 +179,8 @@ def test_curve_labels() -> None:
         run_info("i", map="3m", config={"role_interval": 5, "td_lambda": 0.0}),
         run_info("j", map="3m", config={"role_interval": 5, "mixer": "qplex"}),
         run_info("k", map="3m", config={"role_interval": 5, "mixer": "qmix"}),
+        run_info("l", map="3m", algo="roma", config={"roma_hypernet_layers": 2}),
+        run_info("m", map="3m", algo="roma", config={"roma_hypernet_layers": 1}),
     ]
     assert curve_labels(runs) == [
         "rode c=5",
@@ -192,6 +194,8 @@ def test_curve_labels() -> None:
         "rode c=5",
         "rode+qplex c=5",  # not with RODE's QMIX runs
         "rode c=5",
+        "roma 2-layer mixer",  # not with ROMA's official one-layer runs
+        "roma",
     ]
 
 
