@@ -4,8 +4,8 @@ A learner whose freshly initialised networks give values far from the returns st
 large TD loss and clipped gradients; where training later runs away, this says whether the
 start already differed. For each ``--variant`` (comma-separated ``--set`` pairs) and seed it
 builds a learner, plays ``--episodes`` episodes at epsilon 1 with its networks, and reports
-the first update's TD loss and gradient norm on them and Q_tot against the return that
-followed (``rode.value_estimates``, ended episodes only).
+the first update's TD loss and gradient norm on them, the spread of the agents' utilities
+Q_i, and Q_tot against the return that followed (``rode.value_estimates``, ended episodes only).
 
     .venv/bin/python benchmarks/value_scale.py --map 3s5z_vs_3s6z \
         --variant algo=qmix --variant algo=roma --variant algo=roma,roma_hypernet_layers=2
@@ -24,8 +24,10 @@ from results_io import cpu_name, save_result
 from rode.actor import Actor, run_episodes
 from rode.config import build_config, map_preset
 from rode.envs.registry import make_env
-from rode.episode_buffer import collate
+from rode.episode_buffer import Batch, collate
 from rode.learner import Learner
+from rode.networks import RodeNetworks, one_hot_last_actions
+from rode.packing import unroll
 from rode.value_estimates import value_estimates
 
 RESULTS = Path(__file__).resolve().parent / "results" / "value_scale"
@@ -44,6 +46,15 @@ def _median(runs: list[dict[str, Any]], key: str) -> float | None:
     return statistics.median(present) if present else None
 
 
+@torch.no_grad()
+def utility_spread(networks: RodeNetworks, b: Batch) -> float:
+    """The standard deviation of Q_i over the available actions of the filled steps."""
+    x = networks.inputs(b.obs, one_hot_last_actions(b.actions, networks.n_actions))
+    h = networks.features(x, unroll(networks.policy_encoder, x))[:, :-1]
+    q = networks.action_values(h, b.roles[:, :-1])
+    return q[b.avail[:, :-1] & b.filled.bool()[..., None, None]].std().item()
+
+
 def measure(map_name: str, variant: str, seed: int, episodes: int) -> dict[str, Any]:
     """One fresh learner's first update on its own epsilon-1 episodes."""
     sets = {**_sets(variant), "batch_size": str(episodes), "seed": str(seed)}
@@ -53,8 +64,14 @@ def measure(map_name: str, variant: str, seed: int, episodes: int) -> dict[str, 
     learner = Learner(env.spec, config)
     played = run_episodes(Actor(env, learner.networks, 5, seed=seed), episodes, epsilon=1.0)
     values = value_estimates(learner.networks, played, config.gamma)
-    first = learner.update(collate(played), 0)
-    return {"td_loss": first["td_loss"], "grad_norm": first["grad_norm"], **values}
+    batch = collate(played)
+    spread = utility_spread(learner.networks, batch)
+    first = learner.update(batch, 0)
+    return {
+        "td_loss": first["td_loss"],
+        "grad_norm": first["grad_norm"],
+        "q_i_std": spread,
+    } | values
 
 
 def main() -> None:
@@ -70,7 +87,7 @@ def main() -> None:
     for variant in args.variant:
         rows[variant] = [measure(args.map, variant, s, args.episodes) for s in range(args.seeds)]
         print(variant, rows[variant], flush=True)
-    keys = ("td_loss", "grad_norm", "overestimate", "overestimate_start")
+    keys = ("td_loss", "grad_norm", "q_i_std", "overestimate", "overestimate_start")
     medians = {variant: {key: _median(runs, key) for key in keys} for variant, runs in rows.items()}
     result = {"map": args.map, "episodes": args.episodes, "cpu": cpu_name(), "medians": medians}
     result["runs"] = rows
