@@ -129,10 +129,17 @@ class Roma(nn.Module):
         return torch.cat([h, self.decoder(rho)], dim=-1)
 
     def utility(self, features: torch.Tensor) -> torch.Tensor:
-        """Q_i = h_t W(e) + c(e) over all actions, [..., A]."""
+        """Q_i = h_t W(e) + c(e) over all actions, [..., A].
+
+        W(e) = M e + m is linear in e, so h_t W(e) = (h_t M) e + h_t m: contracting h_t with
+        M first never builds each row's [H x A] layer, a tensor of H * A per row that made up
+        most of ROMA's update time (the same values, summed in another order).
+        """
         h, e = features.split([self.gru_dim, features.shape[-1] - self.gru_dim], dim=-1)
-        w = self.w(e).unflatten(-1, (self.gru_dim, self.n_actions))
-        return (h.unsqueeze(-2) @ w).squeeze(-2) + self.c(e)
+        hidden, actions = e.shape[-1], self.n_actions
+        h_m = h @ self.w.weight.view(self.gru_dim, actions * hidden)  # h_t M, [..., A * E]
+        h_m_e = (h_m.unflatten(-1, (actions, hidden)) * e.unsqueeze(-2)).sum(-1)
+        return h_m_e + h @ self.w.bias.view(self.gru_dim, actions) + self.c(e)
 
     def inferred(self, steps: RomaSteps, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """q_xi(rho | tau) = N(g(sg(h_{t-1}), x_t)) over a padded batch, h_{-1} = 0: the

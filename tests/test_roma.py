@@ -63,6 +63,27 @@ def test_parameter_counts_are_the_official_ones() -> None:
     assert first.in_features == 128  # o_t, not x_t
 
 
+def test_the_utility_is_h_times_the_hypernetworks_layer() -> None:
+    """Q_i = h_t W(e) + c(e), with W(e) the hypernetwork's output as an [H x A] layer: the
+    contraction that never builds W gives the values and gradients of building it."""
+    spec = EnvSpec("x", n_agents=3, obs_dim=6, state_dim=9, n_actions=5, episode_limit=10)
+    nets = RodeNetworks(spec, _config()).double()  # float64: the two orders agree to 1e-7
+    roma = nets.roma
+    assert roma is not None
+    gen = torch.Generator().manual_seed(0)
+    shape = (4, 7, 3, roma.gru_dim + 16)
+    features = torch.randn(shape, generator=gen, dtype=torch.float64, requires_grad=True)
+    h, e = features.split([roma.gru_dim, 16], dim=-1)
+    w = roma.w(e).unflatten(-1, (roma.gru_dim, 5))  # W(e) [..., H, A]
+    built = (h.unsqueeze(-2) @ w).squeeze(-2) + roma.c(e)
+    torch.testing.assert_close(roma.utility(features), built)
+    inputs = [features, *roma.w.parameters()]
+    ours = torch.autograd.grad(roma.utility(features).pow(2).sum(), inputs)
+    theirs = torch.autograd.grad(built.pow(2).sum(), inputs)
+    for a, b in zip(ours, theirs, strict=True):
+        torch.testing.assert_close(a, b)
+
+
 def test_identifiability_loss_by_hand() -> None:
     """One episode, one step, two agents, L = 1: roles N(0, 1); q_xi N(1, 1) and N(0, 2).
     KL = (0 + (1 + 1) / 1 - 1) / 2 = 0.5 and (ln 2 + 1/2 - 1) / 2 = 0.0966; H = 1.4189 each.
