@@ -118,16 +118,18 @@ def decoder_outputs(
     decoder: SkillDecoder, b: Batch, c: int
 ) -> tuple[torch.Tensor, torch.Tensor, Segments]:
     """L_dec = mean over valid segments of -log q_psi(z | seg), and q_psi(z | seg) [B, S, n]
-    of the skill held (detached; 0 for invalid segments)."""
+    of the skill held (detached; 0 for invalid segments). The decoder reads the valid
+    segments only: the padding and the dead make up much of a batch's, and each segment's
+    value is its own."""
     frames = segment_frames(
         decoder.step_features(b)[:, : b.max_t], c, decoder.skip, decoder.difference
     )
     seg = segments(b, c)
-    logits = decoder(frames.flatten(0, 2)).view(*seg.skills.shape, -1)  # [B, S, n, K]
-    log_q = logits.log_softmax(-1).gather(-1, seg.skills.unsqueeze(-1)).squeeze(-1)
-    valid = seg.valid.float()
-    loss = -(log_q * valid).sum() / valid.sum().clamp(min=1)
-    return loss, log_q.detach().exp() * valid, seg
+    logits = decoder(frames[seg.valid])  # [V, K]
+    log_q = logits.log_softmax(-1).gather(-1, seg.skills[seg.valid].unsqueeze(-1)).squeeze(-1)
+    loss = -log_q.sum() / seg.valid.sum().clamp(min=1)
+    prob = torch.zeros(seg.skills.shape, dtype=log_q.dtype, device=log_q.device)
+    return loss, prob.masked_scatter(seg.valid, log_q.detach().exp()), seg
 
 
 def intrinsic_rewards(prob: torch.Tensor, c: int, t: int) -> torch.Tensor:

@@ -67,7 +67,8 @@ def test_skills_change_only_every_k_steps() -> None:
 def test_the_intrinsic_reward_is_the_decoders_probability_of_the_skill_held() -> None:
     """With alpha = 0, r_low at each whole segment's last step is q_psi(z_held | its frames),
     computed here from the decoder directly; 0 at every other step and after the last whole
-    segment. With alpha = 1 it is the team reward."""
+    segment, and the decoder loss is the mean of -log q_psi over those segments. With alpha = 1
+    r_low is the team reward."""
     k = 4
     env = make_env("toy/rendezvous", 4, seed=0)
     cfg = _config(role_interval=k, hsd_intrinsic_start=0, hsd_alpha_anneal_steps=1, hsd_alpha_min=0)
@@ -80,6 +81,7 @@ def test_the_intrinsic_reward_is_the_decoders_probability_of_the_skill_held() ->
     n, d = env.spec.n_agents, env.spec.agent_state_dim
     blocks = b.state[..., : n * d].unflatten(-1, (n, d))
     expected = torch.zeros_like(reward)
+    log_probs = []
     for e in range(len(b.lengths)):
         for s in range(0, int(b.lengths[e]) - k + 1, k):
             for i in range(n):
@@ -89,7 +91,10 @@ def test_the_intrinsic_reward_is_the_decoders_probability_of_the_skill_held() ->
                 z = int(b.roles[e, s, i])
                 prob = dec((frames[1:] - frames[:-1]).unsqueeze(0)).softmax(-1)[0, z]
                 expected[e, s + k - 1, i] = prob
+                log_probs.append(prob.log())
     torch.testing.assert_close(reward, expected.detach())
+    # L_dec: the mean over those segments (whole, agent alive at the start) of -log q_psi
+    torch.testing.assert_close(losses["hsd_decoder_loss"], -torch.stack(log_probs).mean())
     assert (reward > 0).any() and torch.isfinite(losses["hsd_decoder_loss"])
     team, _, _ = low_level_rewards(dec, b, cfg, env_steps=0)
     torch.testing.assert_close(team, b.reward.unsqueeze(-1).expand_as(team))
