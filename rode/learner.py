@@ -8,7 +8,7 @@ Read top to bottom, the update is the paper's section 2:
   4. one RMSprop step over everything but the forward model, which has its own.
 QPLEX (``--algo qplex``, or RODE's ``mixer: qplex``) is a mixer like the others; it also reads
 each agent's best value and the joint choice (``rode.mixer.mix``), and adds its attention
-regulariser to the loss (``attention_penalty``). ROMA (``--algo roma``) is QMIX whose Q-heads
+regulariser to the loss (``penalised_mix``). ROMA (``--algo roma``) is QMIX whose Q-heads
 read a role sampled every step; its two regularisers (rode/roma.py) join the loss the same way.
 HSD (``--algo hsd``) is the role level over skills plus an independent low level: step 2 with
 a per-agent reward (``agent_reward``) and no mixer, and its decoder's loss joins the rest.
@@ -22,7 +22,7 @@ one timed-out episode is not all padded to its length.
 from __future__ import annotations
 
 import copy
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
@@ -52,7 +52,7 @@ from rode.mixer import mix
 from rode.networks import RodeNetworks, one_hot_last_actions
 from rode.packing import PackedUnroll, Packing, Unroll, gather_time
 from rode.packing import unroll as unroll_padded
-from rode.qplex import QPLEXMixer, joint_choices
+from rode.qplex import Choices, QPLEXMixer, joint_choices
 from rode.role_action_spaces import (
     Clusterer,
     ClusteringUnavailable,
@@ -213,21 +213,20 @@ def action_td_loss(
             y = lambda_returns(b.reward, b.terminated, v, b.filled.bool(), gamma, lam)[p.rows]
     # QPLEX's best value is over the set the agent acted in: A_role AND the env mask, the
     # set the target's max is over too.
-    q_tot = mix(
+    filled = steps(b.filled)
+    q_tot, penalty = penalised_mix(
+        "attention_reg",
         nets.mixer,
         q_taken,
         steps(b.state),
         lambda: joint_choices(
             q, steps(b.actions), nets.allowed_actions(steps(b.avail), steps(b.roles))
         ),
+        filled,
+        config,
     )
-    filled = steps(b.filled)
     exists = filled if agent_reward is None else filled[:, None] * steps(b.alive)
-    return (
-        masked_mean((q_tot - y).pow(2), exists),
-        masked_mean(q_taken.mean(-1), filled),
-        attention_penalty("attention_reg", nets.mixer, q_taken, steps(b.state), filled, config),
-    )
+    return masked_mean((q_tot - y).pow(2), exists), masked_mean(q_taken.mean(-1), filled), penalty
 
 
 # -- 3. role TD (Eq. 4) -----------------------------------------------------------------------
@@ -295,17 +294,16 @@ def role_td_loss(
         y = ret + discount * (1 - ended) * v_next
     # QPLEX: the best role among those the agent chose from; heads without a role are never
     # chosen, so a mixer sized for the most roles gives the values of one sized for these.
-    state = b.state[:, starts]
-    q_tot = mix(
+    q_tot, penalty = penalised_mix(
+        "role_attention_reg",
         nets.role_mixer,
         q_taken,
-        state,
+        b.state[:, starts],
         lambda: joint_choices(
             q_start, roles, nets.allowed_roles(b.avail[:, starts]), drop=stale | dead
         ),
-    )
-    penalty = attention_penalty(
-        "role_attention_reg", nets.role_mixer, q_taken, state, valid, config
+        valid,
+        config,
     )
     return masked_mean((q_tot - y).pow(2), valid), penalty
 
@@ -313,22 +311,24 @@ def role_td_loss(
 # -- QPLEX's attention regulariser (baselines.md 1.3) -----------------------------------------
 
 
-def attention_penalty(
+def penalised_mix(
     key: str,
     mixer: torch.nn.Module,
     q: torch.Tensor,
     state: torch.Tensor,
+    choices: Callable[[], Choices],
     exists: torch.Tensor,
     config: Config,
-) -> dict[str, torch.Tensor]:
-    """{key: qplex_attention_reg * sum_h mean_i (query_h(s) . key_h(u_i))^2} over the steps
-    that exist, of the mix of chosen values q in ``state``; {} unless ``mixer`` is QPLEX. The
-    official code keeps the raw attention logits small, so the softmax over agents does not
-    saturate; it penalises the online mix's logits, as here."""
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The online networks' Q_tot (``rode.mixer.mix``) and, for a QPLEX mixer, {key:
+    qplex_attention_reg * sum_h mean_i (query_h(s) . key_h(u_i))^2} over the steps that exist
+    ({} for the others). The official code keeps the raw attention logits small, so the softmax
+    over agents does not saturate, and takes them from the mix itself, as here."""
     if not isinstance(mixer, QPLEXMixer):
-        return {}
-    logits = mixer.attention_logits(state, q)  # [..., heads, n]
-    return {key: config.qplex_attention_reg * masked_mean(logits.pow(2).mean(-1).sum(-1), exists)}
+        return mix(mixer, q, state, choices), {}
+    q_tot, logits = mixer.mix(q, state, choices())  # logits [..., heads, n]
+    penalty = config.qplex_attention_reg * masked_mean(logits.pow(2).mean(-1).sum(-1), exists)
+    return q_tot, {key: penalty}
 
 
 def check_env_supports(config: Config, spec: EnvSpec) -> None:

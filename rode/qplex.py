@@ -130,10 +130,10 @@ class QPLEXMixer(nn.Module):
         queries = torch.stack([query(state) for query in self.queries], dim=-2)  # [..., H, E]
         return (queries.unsqueeze(-2) * keys).sum(-1)
 
-    def weights(self, state: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-        """w_i(s) = sum_h softmax_i(logit_{h,i} / sqrt(d)) + 1e-10 > 0, [..., n]; with
-        weighted heads each head's softmax is scaled by |g_h(s)| first."""
-        logits = self.attention_logits(state, q)
+    def weights(self, state: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+        """w_i(s) = sum_h softmax_i(logit_{h,i} / sqrt(d)) + 1e-10 > 0, [..., n], from
+        ``attention_logits``; with weighted heads each head's softmax is scaled by |g_h(s)|
+        first."""
         alpha = torch.softmax(logits / math.sqrt(self.embed_dim), dim=-1)
         if self.head_weights is not None:
             alpha = alpha * self.head_weights(state).abs().unsqueeze(-1)
@@ -149,11 +149,19 @@ class QPLEXMixer(nn.Module):
 
     def forward(self, q: torch.Tensor, state: torch.Tensor, choices: Choices) -> torch.Tensor:
         """Q_tot = sum_i Q'_i + sum_i (lambda_i - 1) A'_i, with sg(A'_i) by default, [...]."""
-        w = self.weights(state, q)
+        return self.mix(q, state, choices)[0]
+
+    def mix(
+        self, q: torch.Tensor, state: torch.Tensor, choices: Choices
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Q_tot [...] and the attention logits [..., heads, n] it was mixed with, which the
+        learner's regulariser penalises (one computation for both, as in the official code)."""
+        logits = self.attention_logits(state, q)
+        w = self.weights(state, logits)
         b = self.c(state) / self.n_agents  # b_i(s) = c(s) / n, the same for every agent
         q_prime = w * q + b  # Q'_i
         advantage = w * (q - choices.q_max)  # A'_i = Q'_i - V'_i
         if self.stop_gradient:
             advantage = advantage.detach()
         lam = self.lambdas(state, choices.one_hot)
-        return q_prime.sum(-1) + ((lam - 1) * advantage).sum(-1)
+        return q_prime.sum(-1) + ((lam - 1) * advantage).sum(-1), logits

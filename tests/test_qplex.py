@@ -49,6 +49,11 @@ def _mixer(
     return mixer
 
 
+def _weights(mixer: QPLEXMixer, state: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """w_i of the mix of q in ``state``."""
+    return mixer.weights(state, mixer.attention_logits(state, q))
+
+
 def test_parameter_count_is_the_official_mixers() -> None:
     """baselines.md section 5: n = 8, |A| = 14, S = 216, unit_dim 7 gives 89,957 parameters."""
     mixer = QPLEXMixer(8, 216, 7, 14)
@@ -91,7 +96,7 @@ def test_lambda_is_positive_and_q_tot_is_the_dueling_sum() -> None:
     q = q_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
     lam = mixer.lambdas(state, choices.one_hot)
     assert (lam > 0).all()
-    w, b = mixer.weights(state, q), mixer.c(state) / N
+    w, b = _weights(mixer, state, q), mixer.c(state) / N
     assert (w > 0).all()
     v_prime, a_prime = w * choices.q_max + b, w * (q - choices.q_max)
     assert (a_prime <= 0).all()
@@ -120,7 +125,7 @@ def test_a_hand_computed_case() -> None:
     state = torch.tensor([1.0, 0.0])
     choices = Choices(torch.tensor([3.0, -1.0]), torch.tensor([[1.0, 0.0], [0.0, 1.0]]))
     q = torch.tensor([2.0, -1.0])
-    torch.testing.assert_close(mixer.weights(state, q), torch.tensor([0.75, 0.25]))
+    torch.testing.assert_close(_weights(mixer, state, q), torch.tensor([0.75, 0.25]))
     torch.testing.assert_close(mixer.lambdas(state, choices.one_hot), torch.tensor([0.75, 0.75]))
     torch.testing.assert_close(mixer(q, state, choices), torch.tensor(3.4375))
     logits = mixer.attention_logits(state, q)  # the regulariser's sum_h mean_i logit^2
@@ -139,8 +144,8 @@ def test_weighted_heads_scale_each_heads_attention_by_its_weight() -> None:
     state, q = torch.randn(16, STATE, generator=gen), torch.randn(16, N, generator=gen)
     alpha = torch.softmax(mixer.attention_logits(state, q) / math.sqrt(mixer.embed_dim), dim=-1)
     expected = 2.0 * alpha[..., 0, :] + 0.5 * alpha[..., 1, :] + 1e-10
-    torch.testing.assert_close(mixer.weights(state, q), expected)
-    torch.testing.assert_close(_mixer(13).weights(state, q).sum(-1), torch.full((16,), 2.0))
+    torch.testing.assert_close(_weights(mixer, state, q), expected)
+    torch.testing.assert_close(_weights(_mixer(13), state, q).sum(-1), torch.full((16,), 2.0))
 
 
 def test_nonlinear_keys_read_each_agents_chosen_value() -> None:
@@ -171,7 +176,7 @@ def test_nonlinear_keys_read_each_agents_chosen_value() -> None:
     torch.testing.assert_close(nonlinear.attention_logits(state, q), expected)
     q = q.requires_grad_(True)
     (grad_q,) = torch.autograd.grad(nonlinear(q, state, choices).sum(), q)
-    assert not torch.allclose(grad_q, nonlinear.weights(state, q).detach())
+    assert not torch.allclose(grad_q, _weights(nonlinear, state, q).detach())
 
 
 @pytest.mark.parametrize("stop_gradient", [True, False])
@@ -188,13 +193,13 @@ def test_gradients_stop_where_the_official_code_stops_them(stop_gradient: bool) 
     q = q_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
     (grad_q,) = torch.autograd.grad(mixer(q, state, choices).sum(), q, retain_graph=True)
     with torch.no_grad():
-        w, lam = mixer.weights(state, q), mixer.lambdas(state, choices.one_hot)
+        w, lam = _weights(mixer, state, q), mixer.lambdas(state, choices.one_hot)
     torch.testing.assert_close(grad_q, w if stop_gradient else lam * w)
 
     transform = [*mixer.queries.parameters(), *mixer.keys.parameters(), *mixer.c.parameters()]
     lambda_net = [*mixer.upsilon.parameters(), *mixer.phi.parameters(), *mixer.psi.parameters()]
     grads = torch.autograd.grad(mixer(q.detach(), state, choices).sum(), transform + lambda_net)
-    q_prime_sum = (mixer.weights(state, q) * q.detach() + mixer.c(state) / N).sum()
+    q_prime_sum = (_weights(mixer, state, q) * q.detach() + mixer.c(state) / N).sum()
     through_q_prime = torch.autograd.grad(q_prime_sum, transform)
     same = [torch.allclose(g, ref) for g, ref in zip(grads, through_q_prime, strict=False)]
     assert all(same) if stop_gradient else not all(same)  # sg: the advantage misses them
