@@ -19,7 +19,7 @@ the attention and c(s) learn through sum_i Q'_i alone (a Qatten mixer) and lambd
 advantage term alone; that produced the published numbers and is the default here
 (``qplex_stop_gradient``; false gives every term its gradient). The official SMAC config leaves
 the heads unweighted and its comment suggests weighting them (an MLP g(s) -> one weight a head)
-on MMM2 and 3s5z_vs_3s6z; that is ``qplex_weighted_head``. Its MMM2 config also sets
+on MMM2 and 3s5z_vs_3s6z; that is ``qplex_weighted_head``. For MMM2 it also suggests
 ``nonlinear``: each key reads [u_i, Q_i], so the weights depend on the chosen values and Q_tot
 is no longer linear in them (``qplex_nonlinear``; V'_i then moves with the joint action, so
 IGM is no longer guaranteed, as in the official code).
