@@ -36,7 +36,9 @@ BIN = Path(sys.executable).parent
 
 SCRAPE_S = 2  # Prometheus scrape interval in the rendered config: a short job sees many scrapes
 UP_TIMEOUT_S = 120
-JOB_TIMEOUT_S = 150
+# The job takes 60-120 s beside two busy training processes on 2 cores; 150 s was passed once
+# there (session 43). A deadline only: a job that ends sooner is not waited for.
+JOB_TIMEOUT_S = 300
 SCRAPE_WAIT_S = 45  # after the job: Ray's metrics agent exports on an interval, then a scrape
 
 # Queries (panel id, refId) that only show data after a rare event, and why. A healthy short run
