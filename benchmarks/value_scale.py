@@ -22,22 +22,14 @@ import torch
 from results_io import cpu_name, save_result
 
 from rode.actor import Actor, run_episodes
-from rode.config import build_config, map_preset
+from rode.config import build_config, map_preset, parse_sets
 from rode.envs.registry import make_env
 from rode.episode_buffer import Batch, collate
 from rode.learner import Learner
-from rode.networks import RodeNetworks, one_hot_last_actions
-from rode.packing import unroll
-from rode.value_estimates import value_estimates
+from rode.networks import RodeNetworks
+from rode.value_estimates import played_values, value_estimates
 
 RESULTS = Path(__file__).resolve().parent / "results" / "value_scale"
-
-
-def _sets(variant: str) -> dict[str, str]:
-    pairs = [pair.split("=", 1) for pair in variant.split(",")]
-    if any(len(pair) != 2 for pair in pairs):
-        raise SystemExit(f"--variant {variant!r}: expected KEY=VALUE[,KEY=VALUE...]")
-    return dict(pairs)
 
 
 def _median(runs: list[dict[str, Any]], key: str) -> float | None:
@@ -49,15 +41,13 @@ def _median(runs: list[dict[str, Any]], key: str) -> float | None:
 @torch.no_grad()
 def utility_spread(networks: RodeNetworks, b: Batch) -> float:
     """The standard deviation of Q_i over the available actions of the filled steps."""
-    x = networks.inputs(b.obs, one_hot_last_actions(b.actions, networks.n_actions))
-    h = networks.features(x, unroll(networks.policy_encoder, x))[:, :-1]
-    q = networks.action_values(h, b.roles[:, :-1])
+    q = played_values(networks, b)
     return q[b.avail[:, :-1] & b.filled.bool()[..., None, None]].std().item()
 
 
 def measure(map_name: str, variant: str, seed: int, episodes: int) -> dict[str, Any]:
     """One fresh learner's first update on its own epsilon-1 episodes."""
-    sets = {**_sets(variant), "batch_size": str(episodes), "seed": str(seed)}
+    sets = {**parse_sets(variant.split(",")), "batch_size": str(episodes), "seed": str(seed)}
     config = build_config(map_name, map_preset(map_name), sets=sets)
     env = make_env(map_name, min(episodes, 8), seed=seed)
     torch.manual_seed(seed)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 
 from rode.data_parallel import masked_mean
-from rode.episode_buffer import Episode, collate
+from rode.episode_buffer import Batch, Episode, collate
 from rode.mixer import IndependentQ, mix
 from rode.networks import RodeNetworks, one_hot_last_actions
 from rode.packing import unroll
@@ -32,6 +32,13 @@ def returns_to_go(reward: torch.Tensor, gamma: float) -> torch.Tensor:
     return g
 
 
+def played_values(networks: RodeNetworks, b: Batch) -> torch.Tensor:
+    """Q_i(tau_t, .) [B, T, n, A] at the steps that act, under the roles the batch holds."""
+    x = networks.inputs(b.obs, one_hot_last_actions(b.actions, networks.n_actions))
+    h = networks.features(x, unroll(networks.policy_encoder, x))[:, :-1]
+    return networks.action_values(h, b.roles[:, :-1])
+
+
 @torch.no_grad()
 def value_estimates(
     networks: RodeNetworks, episodes: list[Episode], gamma: float
@@ -43,12 +50,9 @@ def value_estimates(
         keys = ("q_tot_mean", "return_to_go_mean", "overestimate", "overestimate_start")
         return {"value_episodes": 0} | dict.fromkeys(keys)
     b = collate(ended)
-    x = networks.inputs(b.obs, one_hot_last_actions(b.actions, networks.n_actions))
-    h = networks.features(x, unroll(networks.policy_encoder, x))[:, :-1]  # the steps that act
-    roles = b.roles[:, :-1]
-    q = networks.action_values(h, roles)
+    q = played_values(networks, b)
     q_taken = q.gather(-1, b.actions.unsqueeze(-1)).squeeze(-1)
-    allowed = networks.allowed_actions(b.avail[:, :-1], roles)
+    allowed = networks.allowed_actions(b.avail[:, :-1], b.roles[:, :-1])
     # Padded steps allow no choice, and QPLEX's max over none would make them NaN.
     padded = (b.filled == 0).unsqueeze(-1).expand_as(q_taken)
     q_tot = mix(  # [B, T]
