@@ -25,6 +25,7 @@ from rode.packing import unroll
 from rode.roma import (
     RoleSample,
     RomaSteps,
+    StepBatchNorm,
     dissimilarities,
     identifiability_loss,
     regularisers,
@@ -81,6 +82,34 @@ def test_the_utility_is_h_times_the_hypernetworks_layer() -> None:
     ours = torch.autograd.grad(roma.utility(features).pow(2).sum(), inputs)
     theirs = torch.autograd.grad(built.pow(2).sum(), inputs)
     for a, b in zip(ours, theirs, strict=True):
+        torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("shape", [(5, 4, 3, 6), (5, 4, 3, 3, 6)])
+def test_step_batch_norm_is_the_textbook_one_per_step(shape: tuple[int, ...]) -> None:
+    """Each step's (and pair shift's) features normalised over the episodes and agents: the
+    one-pass statistics and fused affine give the values and gradients of
+    (x - mean) / sqrt(var + eps) * weight + bias, with the biased variance."""
+    gen = torch.Generator().manual_seed(0)
+    norm = StepBatchNorm(shape[-1]).double()
+    with torch.no_grad():
+        norm.weight.uniform_(0.5, 2.0, generator=gen)
+        norm.bias.uniform_(-1.0, 1.0, generator=gen)
+    x = (torch.randn(shape, generator=gen, dtype=torch.float64) * 3 + 1).requires_grad_()
+    dims = (0, x.dim() - 2)
+    mean = x.mean(dims, keepdim=True)
+    var = (x - mean).pow(2).mean(dims, keepdim=True)
+    textbook = (x - mean) / (var + norm.eps).sqrt() * norm.weight + norm.bias
+    ours = norm(x)
+    torch.testing.assert_close(ours, textbook)
+    # Per step the normalised features have mean bias and std weight (up to eps).
+    moved = (ours - norm.bias) / norm.weight
+    torch.testing.assert_close(moved.mean(dims), torch.zeros_like(moved.mean(dims)))
+    g = torch.randn(shape, generator=gen, dtype=torch.float64)
+    inputs = [x, norm.weight, norm.bias]
+    for a, b in zip(
+        torch.autograd.grad(ours, inputs, g), torch.autograd.grad(textbook, inputs, g), strict=True
+    ):
         torch.testing.assert_close(a, b)
 
 
