@@ -4,6 +4,11 @@ Every c steps (the role interval) each agent picks a role epsilon-greedily among
 least one available action; in between it acts epsilon-greedily inside A_role AND the env
 mask, exploring uniformly over that same set. ROMA's agents draw a new role every step, with
 noise from the actor's generator. Finished episodes are returned whole.
+
+Each env starts its next episode as soon as one ends, except in lockstep (ROMA's official
+runner, whose batch norms normalise over the envs of a step): there an env whose episode
+ended waits, acting on zero inputs as the official runner's finished envs do and recording
+nothing, until every env's episode has ended, and then all start together.
 """
 
 from __future__ import annotations
@@ -92,12 +97,25 @@ class TeamPolicy:
         self.roles = torch.zeros(b, n, dtype=torch.long)
 
     @torch.no_grad()
-    def act(self, obs: np.ndarray, avail_mask: np.ndarray, epsilon: float) -> np.ndarray:
-        """Actions [B, n] for observations [B, n, obs] and masks [B, n, A]; one step on."""
+    def act(
+        self,
+        obs: np.ndarray,
+        avail_mask: np.ndarray,
+        epsilon: float,
+        idle: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Actions [B, n] for observations [B, n, obs] and masks [B, n, A]; one step on.
+
+        Envs ``idle`` [B] (waiting in lockstep) act on a zero observation and, after their
+        first idle step, a zero last action: the inputs the official parallel runner gives a
+        finished env, which its batch norms see with the rest."""
         net = self.net
         n_envs, n = avail_mask.shape[:2]
         avail = torch.from_numpy(avail_mask)
-        x = net.inputs(torch.from_numpy(obs), self._last_action).view(n_envs * n, -1)
+        inputs = torch.from_numpy(obs)
+        if idle is not None:
+            inputs = inputs.masked_fill(torch.from_numpy(idle)[:, None, None], 0.0)
+        x = net.inputs(inputs, self._last_action).view(n_envs * n, -1)
         if net.uses_roles:
             self._h_role = net.role_encoder.step(x, self._h_role)
             choose = torch.from_numpy(self.t % self.c == 0)
@@ -110,6 +128,8 @@ class TeamPolicy:
         q = net.action_values(h, self.roles)
         actions = epsilon_greedy(q, net.allowed_actions(avail, self.roles), epsilon, self._gen)
         self._last_action = torch.nn.functional.one_hot(actions, net.n_actions).float()
+        if idle is not None:
+            self._last_action[torch.from_numpy(idle)] = 0.0
         self.t = self.t + 1
         return actions.numpy()
 
@@ -133,9 +153,13 @@ class Actor:
         seed: int,
         actor_id: int = 0,
         incarnation: int = 0,
+        lockstep: bool = False,
     ) -> None:
         self.env = env
         self.actor_id, self.incarnation = actor_id, incarnation
+        self.lockstep = lockstep
+        self._waiting = np.zeros(env.num_envs, bool)  # lockstep: episode over, not restarted
+        self.env_steps = 0  # steps taken in episodes that are recorded (not a waiting env's)
         self.policy_version = 0
         # the exploration noise's; a checkpoint with the replay carries its state
         self.rng = torch.Generator().manual_seed(seed)
@@ -153,15 +177,18 @@ class Actor:
     def step(self, epsilon: float) -> list[Episode]:
         """One step of every env; returns the episodes that finished on it."""
         rec, policy = self._rec, self.policy
-        t = policy.t.copy()  # this step's index in each env's episode
-        act = policy.act(self._batch.obs, self._batch.avail, epsilon)
-        rec.actions[self._rows, t] = act
-        rec.roles[self._rows, t] = policy.roles.numpy()
+        rows = np.flatnonzero(~self._waiting)  # the envs whose step is recorded
+        t = policy.t[rows]  # this step's index in each of their episodes
+        idle = self._waiting if self.lockstep else None
+        act = policy.act(self._batch.obs, self._batch.avail, epsilon, idle)
+        rec.actions[rows, t] = act[rows]
+        rec.roles[rows, t] = policy.roles.numpy()[rows]
         nb = self.env.step(act)
-        rec.reward[self._rows, t] = nb.reward
+        rec.reward[rows, t] = nb.reward[rows]
+        self.env_steps += len(rows)
         t = policy.t
         finished: list[Episode] = []
-        done = np.flatnonzero(nb.done)
+        done = np.flatnonzero(nb.done & ~self._waiting)
         if len(done):
             rec.observe(
                 done,
@@ -177,8 +204,16 @@ class Actor:
                 ep.seq, ep.policy_version, ep.slot = self._seq, self.policy_version, i
                 self._seq += 1
                 finished.append(ep)
-            policy.reset(done)
-        rec.observe(self._rows, policy.t, *self._observation(nb))
+            if self.lockstep:
+                self._waiting[done] = True
+            else:
+                policy.reset(done)
+        if self._waiting.all():  # lockstep: every episode is over, all begin again
+            nb = self.env.reset()
+            policy.reset(self._rows)
+            self._waiting[:] = False
+        rows = np.flatnonzero(~self._waiting)
+        rec.observe(rows, policy.t[rows], *(x[rows] for x in self._observation(nb)))
         self._batch = nb
         return finished
 

@@ -123,6 +123,19 @@ AUTHORS_PRESET: dict[str, Any] = {
     "epsilon_reanneal_steps": 70_000,
 }
 
+# ROMA's official SMAC runs (baselines.md 2.5): 8 envs in lockstep and one learner update per
+# 8 episodes (32 sampled per 8 inserted), the target networks copied every 200 episodes (25
+# updates). Every other algorithm here updates once per episode, as its official code does.
+ROMA_PRESET: dict[str, Any] = {
+    "lockstep_envs": True,
+    "num_envs": 8,
+    "samples_per_insert": 4.0,
+    "target_update_interval": 25,
+}
+# The official config's role variance floor and entropy weight are its MMM2 values; its README:
+# "To test other maps, add parameters h_loss_weight=5e-2 var_floor=1e-4".
+ROMA_OFF_MMM2: dict[str, Any] = {"roma_h_loss_weight": 0.05, "roma_var_floor": 1e-4}
+
 Choice = TypeVar("Choice", bound=StrEnum)
 
 
@@ -362,6 +375,10 @@ class Config(AlgoConfig):
     seed: int = 0
     steps: int = 2_050_000
     num_envs: int = 8
+    # Start every env's episodes together and let an env whose episode ended wait on zero
+    # inputs until all have ended (rode.actor): ROMA's official runner, whose batch norms see
+    # the envs of one step. Otherwise each env starts its next episode at once.
+    lockstep_envs: bool = False
     # Fixed-size observations of the nearest N allies / enemies (skirmish maps; paper 4.3's
     # transfer setup). 0 = SMAC's default layout, every unit in its own slot.
     obs_allies: int = 0
@@ -515,14 +532,28 @@ def map_preset(name: str) -> dict[str, Any]:
     return {**AUTHORS_PRESET, **own} if registry.skirmish_map_name(name) else own
 
 
+def algo_preset(algo: Algo, map_name: str) -> dict[str, Any]:
+    """Config an algorithm's official code runs with where ours defaults otherwise ({} but
+    for ROMA)."""
+    if algo != Algo.ROMA:
+        return {}
+    bare = registry.skirmish_map_name(map_name) or map_name
+    return ROMA_PRESET if bare == "MMM2" else {**ROMA_PRESET, **ROMA_OFF_MMM2}
+
+
 def build_config(
     map_name: str,
     preset: dict[str, Any],
     file: str | Path | None = None,
     sets: dict[str, Any] | None = None,
 ) -> Config:
-    """Layer defaults, the map preset, the file and the overrides; validate the result."""
-    config = apply(Config(map=map_name), preset)
-    if file is not None:
-        config = apply(config, read_file(file))
-    return apply(config, sets or {}).validate()
+    """Layer defaults, the preset of the algorithm the layers choose, the map preset, the file
+    and the overrides; validate the result."""
+    layers = [preset, read_file(file) if file is not None else {}, sets or {}]
+    chosen = Config(map=map_name)
+    for layer in layers:
+        chosen = apply(chosen, layer)
+    config = apply(Config(map=map_name), algo_preset(chosen.algo, map_name))
+    for layer in layers:
+        config = apply(config, layer)
+    return config.validate()

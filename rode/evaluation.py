@@ -24,7 +24,7 @@ def play(
     """``episodes`` greedy episodes of ``map_name``, on min(num_envs, episodes) envs at once."""
     env = make_env(map_name, min(config.num_envs, episodes), seed, **config.env_options())
     try:
-        actor = Actor(env, networks, config.role_interval, seed)
+        actor = Actor(env, networks, config.role_interval, seed, lockstep=config.lockstep_envs)
         return run_episodes(actor, episodes, epsilon=0.0)
     finally:
         env.close()

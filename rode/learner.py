@@ -526,7 +526,7 @@ class Learner:
         which no parameter shares: the action TD's reads the roles' hidden states without a
         gradient. Then the figures to log. HSD's alpha and ROMA's w_D follow ``env_steps``."""
         nets, target, cfg = self.networks, self.target, self.config
-        x = nets.inputs(b.obs, one_hot_last_actions(b.actions, self.spec.n_actions))
+        x = nets.inputs(b.obs, one_hot_last_actions(b.actions, self.spec.n_actions, b.filled))
         p = self.unroll.packing(b)
 
         def target_hidden() -> Hidden:

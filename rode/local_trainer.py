@@ -65,7 +65,13 @@ class InProcessLearner:
         self.config = config
         self.env = make_env(config.map, config.num_envs, config.seed, **config.env_options())
         self.learner = Learner(self.env.spec, config, clusterer)
-        self.actor = Actor(self.env, self.learner.networks, config.role_interval, config.seed)
+        self.actor = Actor(
+            self.env,
+            self.learner.networks,
+            config.role_interval,
+            config.seed,
+            lockstep=config.lockstep_envs,
+        )
         self.buffer = EpisodeBuffer(config.buffer_size, config.seed, config.replay_float16)
         bs = config.batch_size
         self.limiter = RateLimiter(config.samples_per_insert, bs, min_size=bs, error_buffer=0)
@@ -79,8 +85,9 @@ class InProcessLearner:
 
     def advance(self) -> Clock:
         cfg, learner = self.config, self.learner
+        before = self.actor.env_steps
         finished = self.actor.step(cfg.epsilon_at(self.env_steps))
-        self.env_steps += self.env.num_envs
+        self.env_steps += self.actor.env_steps - before
         for ep in finished:
             self.buffer.add(ep)
             self.limiter.insert()

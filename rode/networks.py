@@ -148,12 +148,16 @@ class RodeNetworks(nn.Module):
         return torch.where(ok.any(-1, keepdim=True), ok, self.role_valid.expand_as(ok))
 
 
-def one_hot_last_actions(actions: torch.Tensor, n_actions: int) -> torch.Tensor:
-    """Actions [B, T, n] to the one-hot previous action of every step 0..T, [B, T+1, n, A].
+def one_hot_last_actions(
+    actions: torch.Tensor, n_actions: int, filled: torch.Tensor
+) -> torch.Tensor:
+    """Actions [B, T, n] to the one-hot previous action of every step 0..T, [B, T+1, n, A];
+    zero after the padding's first step (``filled`` [B, T]: the actions that were taken), as
+    in the official batches. Only ROMA's batch norms read padded steps.
 
-    A scatter into zeros, not ``F.one_hot``, which reads the actions' range back to the host
-    to check it: a sync per update on a GPU."""
+    A scatter, not ``F.one_hot``, which reads the actions' range back to the host to check
+    it: a sync per update on a GPU."""
     b, t, n = actions.shape
     one_hot = torch.zeros(b, t + 1, n, n_actions, device=actions.device)
-    one_hot[:, 1:].scatter_(-1, actions.unsqueeze(-1), 1.0)
+    one_hot[:, 1:].scatter_(-1, actions.unsqueeze(-1), filled[..., None, None].expand(b, t, n, 1))
     return one_hot

@@ -24,9 +24,13 @@ wrapped in a softplus (``roma_ce_softplus=false`` drops it), d_phi scores sample
 "MI" term is the likelihood of j's role under i's distribution (the paper's use trajectories;
 not offered), and w_D is divided by n (the paper's: ``roma_dis_loss_weight`` times n). As in
 the code, padded steps and dead agents are not masked out of the regularisers, and every
-batch norm normalises with the statistics of the batch at hand, never running ones. Epsilon
-anneals as for every algorithm here, as the RODE paper ran its baselines (the official config's
-50 steps is ``--set epsilon_anneal_steps=50``).
+batch norm normalises with the statistics of the batch at hand, never running ones. So the
+envs act as the official parallel runner steps them (``ROMA_PRESET`` in rode/config.py): 8 in
+lockstep, an env whose episode ended waiting on zero inputs until all have, so each step's
+batch norms see what the learner's see at that step; and one update per 8 episodes, the
+target copied every 200 episodes. Off MMM2 the entropy weight and variance floor are the
+README's for other maps. Epsilon anneals as for every algorithm here, as the RODE paper ran
+its baselines (the official config's 50 steps is ``--set epsilon_anneal_steps=50``).
 """
 
 from __future__ import annotations

@@ -34,7 +34,7 @@ Trained = tuple[Learner, Batch, Config]
 
 
 def q_values(net: RodeNetworks, b: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-    x = net.inputs(b.obs, one_hot_last_actions(b.actions, net.n_actions))
+    x = net.inputs(b.obs, one_hot_last_actions(b.actions, net.n_actions, b.filled))
     with torch.no_grad():
         q = net.action_values(unroll(net.policy_encoder, x), b.roles)
         rq = net.role_values(unroll(net.role_encoder, x))

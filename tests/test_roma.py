@@ -1,6 +1,7 @@
 """ROMA (rode/roma.py): the official sizes, both regularisers on hand-computed cases, the weight
-schedule, where each loss's gradient goes, a reproducible role sample, short learning runs on
-the toy task and 3m, and a checkpoint round trip."""
+schedule, where each loss's gradient goes, a reproducible role sample, the official runner's
+lockstep envs and update rate, short learning runs on the toy task and 3m, and a checkpoint
+round trip."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from short_runs import greedy_and_random, train_short
 from short_runs import metrics as _metrics
 
 from rode.actor import Actor, TeamPolicy, run_episodes
-from rode.config import Config, build_config
+from rode.config import Config, build_config, map_preset
 from rode.envs.base import EnvSpec
 from rode.envs.registry import make_env
 from rode.episode_buffer import collate
@@ -176,7 +177,7 @@ def _batch_and_networks(**sets: object) -> tuple[RodeNetworks, torch.Tensor, Rom
     torch.manual_seed(0)
     nets = RodeNetworks(env.spec, _config(**sets))
     b = collate(run_episodes(Actor(env, nets, 5, seed=0), 4, epsilon=1.0))
-    x = nets.inputs(b.obs, one_hot_last_actions(b.actions, env.spec.n_actions))
+    x = nets.inputs(b.obs, one_hot_last_actions(b.actions, env.spec.n_actions, b.filled))
     assert nets.roma is not None
     h = unroll(nets.policy_encoder, x)
     return nets, x, RomaSteps(h, nets.roma.roles(x))
@@ -230,11 +231,90 @@ def test_the_role_sample_is_reproducible_under_a_seed() -> None:
     assert not np.array_equal(greedy_actions(7), greedy_actions(8))
 
 
+# -- the official runner -----------------------------------------------------------------------
+
+
+def test_roma_runs_with_its_official_runner_and_readme_weights() -> None:
+    """8 envs in lockstep, one update per 8 episodes, the target every 25 updates (200
+    episodes); off MMM2 the README's entropy weight and variance floor. A --set, a file or
+    another algorithm keeps its own."""
+    corridor = build_config("corridor", map_preset("corridor"), sets={"algo": "roma"})
+    assert (corridor.lockstep_envs, corridor.num_envs) == (True, 8)
+    assert (corridor.samples_per_insert, corridor.target_update_interval) == (4.0, 25)
+    assert (corridor.roma_h_loss_weight, corridor.roma_var_floor) == (0.05, 1e-4)
+    mmm2 = build_config("MMM2", map_preset("MMM2"), sets={"algo": "roma"})
+    assert (mmm2.roma_h_loss_weight, mmm2.roma_var_floor) == (0.0001, 0.002)
+    assert mmm2.samples_per_insert == 4.0
+    mine = build_config("3m", {}, sets={"algo": "roma", "samples_per_insert": "32"})
+    assert (mine.samples_per_insert, mine.target_update_interval) == (32.0, 25)
+    qmix = build_config("corridor", map_preset("corridor"), sets={"algo": "qmix"})
+    assert (qmix.lockstep_envs, qmix.samples_per_insert, qmix.target_update_interval) == (
+        False,
+        32.0,
+        200,
+    )
+
+
+def test_padded_steps_have_no_last_action() -> None:
+    """ROMA's batch norms read the padding: its last action is zero after the padding's first
+    step (which holds the episode's last action), as in the official batches."""
+    actions = torch.tensor([[[2], [1], [0], [0]], [[1], [2], [1], [2]]])  # [B=2, T=4, n=1]
+    filled = torch.tensor([[1.0, 1.0, 0.0, 0.0], [1.0, 1.0, 1.0, 1.0]])
+    one_hot = one_hot_last_actions(actions, 3, filled)  # [2, 5, 1, 3]
+    assert one_hot[0, :, 0].argmax(-1)[1:3].tolist() == [2, 1]  # steps 1, 2: actions 0, 1
+    assert one_hot[0, 3:].sum() == 0 and one_hot[:, 0].sum() == 0
+    assert one_hot[1, 1:, 0].argmax(-1).tolist() == [1, 2, 1, 2]
+
+
+def test_lockstep_envs_begin_together_and_wait_on_zero_inputs() -> None:
+    """Every env's k-th episode starts on the same step, the one after the longest (k-1)-th
+    ended; a waiting env acts on a zero observation and, after its first waiting step, a zero
+    last action (what the official runner feeds a finished env); only recorded steps count."""
+    config = _config()
+    env = make_env("3m", 4, seed=0)
+    nets = RodeNetworks(env.spec, config)
+    inputs: list[tuple[torch.Tensor, torch.Tensor]] = []
+    build = nets.inputs
+
+    def spy(obs: torch.Tensor, last_action: torch.Tensor) -> torch.Tensor:
+        inputs.append((obs.clone(), last_action.clone()))
+        return build(obs, last_action)
+
+    nets.inputs = spy  # type: ignore[method-assign]
+    actor = Actor(env, nets, config.role_interval, seed=0, lockstep=True)
+    rounds: list[list[tuple[int, int]]] = []  # per round: (slot, length)
+    step = start = 0
+    while len(rounds) < 3 or len(rounds[-1]) < 4:
+        done = actor.step(1.0)
+        step += 1
+        if done:
+            rounds.append(rounds.pop() if rounds and len(rounds[-1]) < 4 else [])
+            rounds[-1].extend((ep.slot, ep.length) for ep in done)
+            if len(rounds[-1]) == 4:
+                lengths = dict(rounds[-1])
+                assert step - start == max(lengths.values())  # the round ends with its longest
+                for slot, length in lengths.items():
+                    for s in range(start + length, step):
+                        obs, last = inputs[s]
+                        assert not obs[slot].any(), (slot, s)
+                        assert last[slot].sum() == (env.spec.n_agents if s == start + length else 0)
+                    assert obs.shape[0] == 4
+                start = step
+    assert len({slot for r in rounds for slot, _ in r}) == 4
+    assert actor.env_steps == sum(length for r in rounds for _, length in r) < 4 * step
+    free = Actor(make_env("3m", 4, seed=0), RodeNetworks(env.spec, config), 5, seed=0)
+    for _ in range(30):
+        free.step(1.0)
+    assert free.env_steps == 4 * 30
+
+
 # -- learning ----------------------------------------------------------------------------------
 
 
 def _train(name: str, tmp_path: Path, **sets: object) -> LocalTrainer:
-    return train_short(name, tmp_path, algo="roma", **sets)
+    """A short run with an update every episode: at the official one per 8 these few thousand
+    steps would hold a few dozen updates."""
+    return train_short(name, tmp_path, algo="roma", samples_per_insert=32, **sets)
 
 
 def test_roma_learns_the_toy_task_above_random(tmp_path: Path) -> None:

@@ -35,7 +35,15 @@ class RolloutWorker:
         torch.manual_seed(seed)
         self.env = make_env(cfg.map, cfg.num_envs, seed, **cfg.env_options())
         self.networks = RodeNetworks(self.env.spec, cfg)
-        self.actor = Actor(self.env, self.networks, cfg.role_interval, seed, actor_id, incarnation)
+        self.actor = Actor(
+            self.env,
+            self.networks,
+            cfg.role_interval,
+            seed,
+            actor_id,
+            incarnation,
+            lockstep=cfg.lockstep_envs,
+        )
         self.learner = learner
         self.tags = {"map": cfg.map, "run": run}
         self.version = 0
@@ -53,7 +61,7 @@ class RolloutWorker:
     def collect(self, steps: int) -> dict[str, Any]:
         """Step every env ``steps`` times, then push the finished episodes in one insert (a
         round trip per finished step cost a fifth to a half of a worker's time)."""
-        start = time.perf_counter()
+        start, before = time.perf_counter(), self.actor.env_steps
         finished = [ep for _ in range(steps) for ep in self.actor.step(self.epsilon)]
         if finished:
             status = ray.get(self.learner.insert.remote(finished))
@@ -66,7 +74,7 @@ class RolloutWorker:
                 if count:
                     tags = {**self.tags, "role": str(role)}
                     metrics.counter("rode_role_selections").inc(count, tags=tags)
-        env_steps = steps * self.env.num_envs
+        env_steps = self.actor.env_steps - before
         metrics.counter("rode_env_steps").inc(env_steps, tags=self.tags)
         return {
             "env_steps": env_steps,
