@@ -119,7 +119,9 @@ def curve_labels(runs: Sequence[dict[str, Any]]) -> list[str]:
     the outlier rule when it is not the paper's,
     ``c=<role_interval>`` when the role-based runs of that map use different intervals
     (QMIX and VDN have no roles, so no c), ROMA's mixer when it is not its official one-layer
-    QMIX, and ``TD(lambda)`` when the targets are not 1-step."""
+    QMIX, ``first port`` for a ROMA run from before it ran as its official runner does (free
+    envs, an update per episode: no ``lockstep_envs``), and ``TD(lambda)`` when the targets
+    are not 1-step."""
     intervals: dict[str, set[int]] = defaultdict(set)
     for run in runs:
         if run["algo"] == Algo.RODE:
@@ -139,6 +141,8 @@ def curve_labels(runs: Sequence[dict[str, Any]]) -> list[str]:
             label += f" c={run['config']['role_interval']}"
         if run["algo"] == Algo.ROMA and run["config"].get("roma_hypernet_layers", 1) != 1:
             label += " 2-layer mixer"
+        if run["algo"] == Algo.ROMA and not run["config"].get("lockstep_envs", False):
+            label += " first port"
         if run["config"].get("td_lambda", 0):
             label += f" TD({run['config']['td_lambda']:g})"
         labels.append(label)

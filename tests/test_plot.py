@@ -167,6 +167,7 @@ def test_value_estimates_legend_sits_below_the_panels_for_many_runs(
 
 
 def test_curve_labels() -> None:
+    lockstep = {"lockstep_envs": True}
     runs = [
         run_info("a", config={"role_interval": 5}),
         run_info("b", config={"role_interval": 10}),
@@ -179,8 +180,9 @@ def test_curve_labels() -> None:
         run_info("i", map="3m", config={"role_interval": 5, "td_lambda": 0.0}),
         run_info("j", map="3m", config={"role_interval": 5, "mixer": "qplex"}),
         run_info("k", map="3m", config={"role_interval": 5, "mixer": "qmix"}),
-        run_info("l", map="3m", algo="roma", config={"roma_hypernet_layers": 2}),
-        run_info("m", map="3m", algo="roma", config={"roma_hypernet_layers": 1}),
+        run_info("l", map="3m", algo="roma", config={"roma_hypernet_layers": 2, **lockstep}),
+        run_info("m", map="3m", algo="roma", config={"roma_hypernet_layers": 1, **lockstep}),
+        run_info("n", map="3m", algo="roma", config={"roma_hypernet_layers": 1}),
     ]
     assert curve_labels(runs) == [
         "rode c=5",
@@ -196,6 +198,7 @@ def test_curve_labels() -> None:
         "rode c=5",
         "roma 2-layer mixer",  # not with ROMA's official one-layer runs
         "roma",
+        "roma first port",  # free envs, an update per episode: not with the official runner's
     ]
 
 

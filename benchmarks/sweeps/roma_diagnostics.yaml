@@ -1,15 +1,17 @@
-# roma_diagnostics (issue 57): why ROMA's values ran away on 3s5z_vs_3s6z seed 0 (its greedy
-# Q_tot 15-31 above the return that followed from 250K on, test return falling). At
-# initialisation its Q_i spread is 9x QMIX's and pymarl's one-layer mixer, ROMA's official one,
-# makes a Q_tot spread 3x that of RODE's two-layer hypernetworks (REPORT.md, issue 57). Each
-# run changes one thing, 500K steps (the runaway is plain by 330K), beside the baselines run:
-# the two-layer mixer, and TD(lambda) targets (0.3, what stopped QMIX's and RODE's runaway on
-# 6h_vs_8z). To run after baselines.yaml, before baselines_seeds.yaml.
+# roma_diagnostics (issue 57): ROMA as its official runner runs it (the baselines grid's runs:
+# 8 envs in lockstep, so each step's batch norms see one step of every env as the learner's
+# do, one update per 8 episodes, the target every 200 episodes, off MMM2 the README's entropy
+# weight and variance floor) beside our first port (free envs, whose batch norms mixed steps of
+# different episodes, an update per episode, the target every 200 updates, MMM2's weights).
+# The first port's 1M runs on 3s5z_vs_3s6z and corridor (sessions 41-44) kept away from the
+# fight and won nothing; on 3s5z_vs_3s6z its values ran away (REPORT.md, issue 57). Two
+# diagnostics of that runaway planned in session 43 (the two-layer mixer, TD(0.3) targets) are
+# not run: they diagnosed the first port.
 # benchmarks/README.md: run from the repo root with `rode sweep
 # benchmarks/sweeps/roma_diagnostics.yaml --hours H --parallel 2`; each run lives in
 # benchmarks/queue/<run>, kept in git, and the same command continues the grid there.
 name: roma_diagnostics
-steps: 500000
+steps: 1000000
 base:
   checkpoint_interval: 50000  # often enough that a killed run loses little
 run_dirs: benchmarks/queue
@@ -17,8 +19,13 @@ registry: file://runs/reproduce/registry
 cpus_per_trial: 1
 grid:
   seed: [0]
-  map: [3s5z_vs_3s6z]
+  map: [3s5z_vs_3s6z, corridor]
 trials:
-  - {algo: roma, steps: 1000000, run: "baselines/baselines-roma-{map}-s{seed}"}
-  - {algo: roma, roma_hypernet_layers: 2, run: "roma_diagnostics/roma_diagnostics-roma-mixer2-{map}-s{seed}"}
-  - {algo: roma, td_lambda: 0.3, run: "roma_diagnostics/roma_diagnostics-roma-td_lambda-{map}-s{seed}"}
+  - {algo: roma, run: "baselines/baselines-roma-{map}-s{seed}"}
+  - algo: roma
+    lockstep_envs: false
+    samples_per_insert: 32
+    target_update_interval: 200
+    roma_h_loss_weight: 0.0001
+    roma_var_floor: 0.002
+    run: "roma_diagnostics/roma_diagnostics-roma-first_port-{map}-s{seed}"
