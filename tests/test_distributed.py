@@ -137,6 +137,18 @@ def test_samples_per_insert_held_near_target(
     assert abs(final["samples_per_insert"] - 16) <= tolerance + 0.5
 
 
+def test_roma_trains_distributed_at_its_official_rate(ray_session: None, tmp_path: Path) -> None:
+    """ROMA's preset on the Ray actors: lockstep envs (a worker counts only recorded steps)
+    and one 32-episode batch per 8 episodes inserted."""
+    trainer = _trainer(tmp_path, steps=3000, actors=1, algo="roma")
+    final = trainer.run()
+    state = trainer.sink.saved[-1].documents["replay_learner"]
+    assert state["env_steps"] >= 3000
+    counted = state["inserts"] - 31  # episodes before the first batch owe no samples
+    assert abs(final["samples_per_insert"] - 4) <= 2 * 32 / counted + 0.5
+    assert "roma_ce_loss" in final and "roma_dis_loss" in final
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
