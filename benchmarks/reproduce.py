@@ -97,7 +97,7 @@ GRIDS = (
     "authors",
     "authors_transfer",
     "baselines",
-    "roma_diagnostics",
+    "first_ports",
     "baselines_seeds",
 )
 # A run's identity is its run dir; these of its trial's values the Run has fields for.

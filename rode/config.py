@@ -123,9 +123,13 @@ AUTHORS_PRESET: dict[str, Any] = {
     "epsilon_reanneal_steps": 70_000,
 }
 
-# ROMA's official SMAC runs (baselines.md 2.5): 8 envs in lockstep and one learner update per
-# 8 episodes (32 sampled per 8 inserted), the target networks copied every 200 episodes (25
-# updates). Every other algorithm here updates once per episode, as its official code does.
+# How an algorithm's official SMAC runs feed its learner, where that is not RODE's and QMIX's
+# one 32-episode batch per episode with the target copied every 200 updates (pymarl counts the
+# target's interval in episodes). QPLEX (baselines.md 1.5-1.6): the README's online command's
+# num_circle=2, two batches per episode, the target every 100 episodes (200 updates).
+QPLEX_PRESET: dict[str, Any] = {"samples_per_insert": 64.0}
+# ROMA (baselines.md 2.5): 8 envs in lockstep and one update per 8 episodes (32 sampled per 8
+# inserted), the target copied every 200 episodes (25 updates).
 ROMA_PRESET: dict[str, Any] = {
     "lockstep_envs": True,
     "num_envs": 8,
@@ -533,8 +537,10 @@ def map_preset(name: str) -> dict[str, Any]:
 
 
 def algo_preset(algo: Algo, map_name: str) -> dict[str, Any]:
-    """Config an algorithm's official code runs with where ours defaults otherwise ({} but
-    for ROMA)."""
+    """Config an algorithm's official code runs with where ours defaults otherwise ({} for
+    RODE, QMIX, VDN and HSD)."""
+    if algo == Algo.QPLEX:
+        return QPLEX_PRESET
     if algo != Algo.ROMA:
         return {}
     bare = registry.skirmish_map_name(map_name) or map_name

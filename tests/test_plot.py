@@ -167,7 +167,8 @@ def test_value_estimates_legend_sits_below_the_panels_for_many_runs(
 
 
 def test_curve_labels() -> None:
-    lockstep = {"lockstep_envs": True}
+    lockstep = {"lockstep_envs": True, "samples_per_insert": 4.0, "target_update_interval": 25}
+    lockstep |= {"num_envs": 8, "roma_h_loss_weight": 0.05, "roma_var_floor": 1e-4}
     runs = [
         run_info("a", config={"role_interval": 5}),
         run_info("b", config={"role_interval": 10}),
@@ -183,6 +184,8 @@ def test_curve_labels() -> None:
         run_info("l", map="3m", algo="roma", config={"roma_hypernet_layers": 2, **lockstep}),
         run_info("m", map="3m", algo="roma", config={"roma_hypernet_layers": 1, **lockstep}),
         run_info("n", map="3m", algo="roma", config={"roma_hypernet_layers": 1}),
+        run_info("o", map="3m", algo="qplex", config={"samples_per_insert": 64.0}),
+        run_info("p", map="3m", algo="qplex", config={"samples_per_insert": 32.0}),
     ]
     assert curve_labels(runs) == [
         "rode c=5",
@@ -199,6 +202,8 @@ def test_curve_labels() -> None:
         "roma 2-layer mixer",  # not with ROMA's official one-layer runs
         "roma",
         "roma first port",  # free envs, an update per episode: not with the official runner's
+        "qplex",
+        "qplex first port",  # one update per episode, not the official two
     ]
 
 

@@ -236,8 +236,8 @@ def test_the_role_sample_is_reproducible_under_a_seed() -> None:
 
 def test_roma_runs_with_its_official_runner_and_readme_weights() -> None:
     """8 envs in lockstep, one update per 8 episodes, the target every 25 updates (200
-    episodes); off MMM2 the README's entropy weight and variance floor. A --set, a file or
-    another algorithm keeps its own."""
+    episodes); off MMM2 the README's entropy weight and variance floor. A --set keeps its own;
+    QPLEX's official runner has two updates per episode, QMIX's one."""
     corridor = build_config("corridor", map_preset("corridor"), sets={"algo": "roma"})
     assert (corridor.lockstep_envs, corridor.num_envs) == (True, 8)
     assert (corridor.samples_per_insert, corridor.target_update_interval) == (4.0, 25)
@@ -247,6 +247,8 @@ def test_roma_runs_with_its_official_runner_and_readme_weights() -> None:
     assert mmm2.samples_per_insert == 4.0
     mine = build_config("3m", {}, sets={"algo": "roma", "samples_per_insert": "32"})
     assert (mine.samples_per_insert, mine.target_update_interval) == (32.0, 25)
+    qplex = build_config("corridor", map_preset("corridor"), sets={"algo": "qplex"})
+    assert (qplex.samples_per_insert, qplex.target_update_interval) == (64.0, 200)
     qmix = build_config("corridor", map_preset("corridor"), sets={"algo": "qmix"})
     assert (qmix.lockstep_envs, qmix.samples_per_insert, qmix.target_update_interval) == (
         False,
