@@ -49,7 +49,7 @@ from rode.envs.base import EnvSpec
 from rode.episode_buffer import Batch
 from rode.hsd import low_level_rewards
 from rode.mixer import mix
-from rode.networks import RodeNetworks, one_hot_last_actions
+from rode.networks import RodeNetworks
 from rode.packing import PackedUnroll, Packing, Unroll, gather_time
 from rode.packing import unroll as unroll_padded
 from rode.qplex import Choices, QPLEXMixer, joint_choices
@@ -526,7 +526,7 @@ class Learner:
         which no parameter shares: the action TD's reads the roles' hidden states without a
         gradient. Then the figures to log. HSD's alpha and ROMA's w_D follow ``env_steps``."""
         nets, target, cfg = self.networks, self.target, self.config
-        x = nets.inputs(b.obs, one_hot_last_actions(b.actions, self.spec.n_actions, b.filled))
+        x = nets.batch_inputs(b)
         p = self.unroll.packing(b)
 
         def target_hidden() -> Hidden:

@@ -11,6 +11,8 @@ Q-selector, and a skill decoder; its low level learns independently (rode/hsd.py
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from torch import nn
 
@@ -23,6 +25,9 @@ from rode.role_policy import DotRolePolicies, QRolePolicies
 from rode.role_selector import DotRoleSelector, QRoleSelector, role_representations
 from rode.roma import Roma
 from rode.trajectory_encoder import FeedForwardEncoder, TrajectoryEncoder
+
+if TYPE_CHECKING:
+    from rode.episode_buffer import Batch
 
 
 class RodeNetworks(nn.Module):
@@ -115,6 +120,11 @@ class RodeNetworks(nn.Module):
             eye = torch.eye(self.n_agents, device=obs.device)
             parts.append(eye.expand(*obs.shape[:-1], self.n_agents))
         return torch.cat(parts, dim=-1)
+
+    def batch_inputs(self, b: Batch) -> torch.Tensor:
+        """Encoder inputs [B, T+1, n, in] of every step of a learner batch, each with the
+        action taken before it."""
+        return self.inputs(b.obs, one_hot_last_actions(b.actions, self.n_actions, b.filled))
 
     def role_values(self, h_role: torch.Tensor) -> torch.Tensor:
         """Q_beta over roles [..., K]; roles that own no action get -inf."""

@@ -17,7 +17,7 @@ import torch
 from rode.data_parallel import masked_mean
 from rode.episode_buffer import Batch, Episode, collate
 from rode.mixer import IndependentQ, mix
-from rode.networks import RodeNetworks, one_hot_last_actions
+from rode.networks import RodeNetworks
 from rode.packing import unroll
 from rode.qplex import joint_choices
 
@@ -34,7 +34,7 @@ def returns_to_go(reward: torch.Tensor, gamma: float) -> torch.Tensor:
 
 def played_values(networks: RodeNetworks, b: Batch) -> torch.Tensor:
     """Q_i(tau_t, .) [B, T, n, A] at the steps that act, under the roles the batch holds."""
-    x = networks.inputs(b.obs, one_hot_last_actions(b.actions, networks.n_actions, b.filled))
+    x = networks.batch_inputs(b)
     h = networks.features(x, unroll(networks.policy_encoder, x))[:, :-1]
     return networks.action_values(h, b.roles[:, :-1])
 

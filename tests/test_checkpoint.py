@@ -25,7 +25,7 @@ from rode.config import Config, map_preset
 from rode.envs.registry import make_env
 from rode.episode_buffer import Batch, collate
 from rode.learner import Learner
-from rode.networks import RodeNetworks, one_hot_last_actions
+from rode.networks import RodeNetworks
 from rode.packing import unroll
 from services.cli import main
 
@@ -34,7 +34,7 @@ Trained = tuple[Learner, Batch, Config]
 
 
 def q_values(net: RodeNetworks, b: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-    x = net.inputs(b.obs, one_hot_last_actions(b.actions, net.n_actions, b.filled))
+    x = net.batch_inputs(b)
     with torch.no_grad():
         q = net.action_values(unroll(net.policy_encoder, x), b.roles)
         rq = net.role_values(unroll(net.role_encoder, x))

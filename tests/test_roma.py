@@ -177,7 +177,7 @@ def _batch_and_networks(**sets: object) -> tuple[RodeNetworks, torch.Tensor, Rom
     torch.manual_seed(0)
     nets = RodeNetworks(env.spec, _config(**sets))
     b = collate(run_episodes(Actor(env, nets, 5, seed=0), 4, epsilon=1.0))
-    x = nets.inputs(b.obs, one_hot_last_actions(b.actions, env.spec.n_actions, b.filled))
+    x = nets.batch_inputs(b)
     assert nets.roma is not None
     h = unroll(nets.policy_encoder, x)
     return nets, x, RomaSteps(h, nets.roma.roles(x))

@@ -14,7 +14,7 @@ from rode.config import Config, ConfigError, map_preset
 from rode.envs.registry import make_env
 from rode.episode_buffer import collate
 from rode.learner import Learner
-from rode.networks import RodeNetworks, one_hot_last_actions
+from rode.networks import RodeNetworks
 from rode.packing import (
     Packing,
     PaddedUnroll,
@@ -86,7 +86,7 @@ def test_actor_q_values_equal_learner_q_values(algo: str, monkeypatch: pytest.Mo
     assert len(episodes) == 3  # fixed-length episodes all end together
     episodes.sort(key=lambda e: e.slot)
     b = collate(episodes)
-    x = net.inputs(b.obs, one_hot_last_actions(b.actions, env.spec.n_actions, b.filled))
+    x = net.batch_inputs(b)
     with torch.no_grad():
         q = net.action_values(unroll(net.policy_encoder, x), b.roles)[:, : b.max_t]
     stepped = torch.stack(acted, 1)  # [B, T, n, A]
