@@ -139,6 +139,9 @@ ROMA_PRESET: dict[str, Any] = {
 # The official config's role variance floor and entropy weight are its MMM2 values; its README:
 # "To test other maps, add parameters h_loss_weight=5e-2 var_floor=1e-4".
 ROMA_OFF_MMM2: dict[str, Any] = {"roma_h_loss_weight": 0.05, "roma_var_floor": 1e-4}
+# HSD (baselines.md 3.5): the official config.json picks skills every steps_per_assign = 10
+# steps, so its decoder reads 4 differenced frames of a segment (2 at RODE's c = 5).
+HSD_PRESET: dict[str, Any] = {"role_interval": 10}
 
 Choice = TypeVar("Choice", bound=StrEnum)
 
@@ -205,11 +208,12 @@ class AlgoConfig:
     roma_hypernet_layers: int = 1
     roma_role_from_obs: bool = False
     roma_ce_softplus: bool = True
-    # HSD (baselines.md 3.5; rode/hsd.py): skills chosen every role_interval steps by a QMIX
-    # over skills, the decoder's input (its features, every hsd_traj_skip-th frame of a
-    # segment, their differences) and LSTM size, and the low level's reward
-    # alpha r + (1 - alpha) q(z | segment): alpha is 1 until hsd_intrinsic_start env steps,
-    # then falls linearly to hsd_alpha_min over hsd_alpha_anneal_steps.
+    # HSD (baselines.md 3.5; rode/hsd.py): skills chosen every role_interval steps (10 in
+    # HSD_PRESET) by a QMIX over skills, the decoder's input (its features, every
+    # hsd_traj_skip-th frame of a segment, their differences) and LSTM size, and the low
+    # level's reward alpha r + (1 - alpha) q(z | segment): alpha is 1 until
+    # hsd_intrinsic_start env steps, then falls linearly to hsd_alpha_min over
+    # hsd_alpha_anneal_steps.
     hsd_skills: int = 8
     hsd_decoder_features: DecoderFeatures = DecoderFeatures.STATE_BLOCK
     hsd_traj_skip: int = 2
@@ -538,9 +542,11 @@ def map_preset(name: str) -> dict[str, Any]:
 
 def algo_preset(algo: Algo, map_name: str) -> dict[str, Any]:
     """Config an algorithm's official code runs with where ours defaults otherwise ({} for
-    RODE, QMIX, VDN and HSD)."""
+    RODE, QMIX and VDN)."""
     if algo == Algo.QPLEX:
         return QPLEX_PRESET
+    if algo == Algo.HSD:
+        return HSD_PRESET
     if algo != Algo.ROMA:
         return {}
     bare = registry.skirmish_map_name(map_name) or map_name

@@ -1,9 +1,10 @@
 """HSD, hierarchical learning with skill discovery (Yang et al., AAMAS 2020), as
 ../shared/reference/baselines.md section 3 describes its official code, on our GRU agents.
 
-Every k steps (``role_interval``) each agent picks one of K skills z with a high-level Q over
-skills, mixed by QMIX and trained on the team reward of the k-step segment: this is RODE's role
-level as it stands (role encoder, a plain Q-selector, role mixer, ``role_td_loss``), with K
+Every k steps (``role_interval``: 10, the official config's steps_per_assign, in
+``HSD_PRESET``) each agent picks one of K skills z with a high-level Q over skills, mixed by
+QMIX and trained on the team reward of the k-step segment: this is RODE's role level as it
+stands (role encoder, a plain Q-selector, role mixer, ``role_td_loss``), with K
 skills that every action may serve instead of clustered roles. In between, a skill-conditioned
 low level (the shared GRU, one Q-head per skill) learns by independent Q-learning on
 
@@ -24,21 +25,29 @@ the puck and the agent itself; ours are move flags and enemies):
   same frame for every agent and whatever it sees. ``obs`` gives it the whole observation
   (egocentric, noisier across slots).
 - Intrinsic-reward schedule: alpha = 1 (no intrinsic reward) for the first
-  ``hsd_intrinsic_start`` env steps (50K: the default epsilon anneal, so skills are first
-  learnt on the team reward), then linear to 0.6 over ``hsd_alpha_anneal_steps`` (200K, about
-  the official 40 drops of 0.01 at 100 episodes each at SMAC episode lengths). The official
-  gate, a drop of 0.01 after each evaluation won >= 70% of the time, is not used: on hard
-  maps it may never open, a distributed learner sees no evaluations, and a schedule of the env
-  steps the checkpoint carries resumes exactly.
+  ``hsd_intrinsic_start`` env steps (50K: the paper's epsilon anneal on most maps, so skills
+  are first learnt on the team reward; on its slow-anneal maps, 3s5z_vs_3s6z among them, it
+  comes while epsilon is still near 0.9), then linear to 0.6 over ``hsd_alpha_anneal_steps``
+  (200K, about the official 40 drops of 0.01 at 100 episodes each at SMAC episode lengths). The
+  official gate, a drop of 0.01 after each evaluation won >= 70% of the time, is not used: on
+  hard maps it may never open, a distributed learner sees no evaluations, and a schedule of the
+  env steps the checkpoint carries resumes exactly.
 - The intrinsic reward lands on the segment's last transition, whose Q-head is the skill that
   earned it (the official code stores it on the next transition, under the new skill); the
   episode's last, incomplete segment gets none, as in the official code.
+- Exploration: the paper's epsilon for every method (1.0 to 0.05 over 50K steps, 500K on
+  its three slow maps, "for both RODE and all the baselines"), where the official code anneals
+  one epsilon from 0.5 over 1000 episodes.
 Departures from the official code, to share the learner of the other algorithms: a GRU low
 level over (o, a_prev, id) where it has an MLP over [o, z]; a high level on the current input
-with a_prev and id (64 units, RODE's two-layer QMIX hypernetworks, where it has 128 units over
-o and one-layer ones); the segment's plain reward sum without the official extra gamma^k
-(``role_return=smdp`` discounts within it); double Q, RMSprop and hard target updates; and the
-decoder trained on every batch's segments inside the one update.
+with a_prev and id (64 units, RODE's two-layer QMIX hypernetworks with a 32-wide mixing layer,
+where it has 128 units over o and one-layer ones 64 wide); the segment's plain reward sum
+without the official extra gamma^k (``role_return=smdp`` discounts within it); double Q,
+RMSprop and hard target updates; and the decoder trained on every batch's segments inside the
+one update, scoring the intrinsic reward of replayed segments it has trained on before, where
+the official one takes one step per 1000 fresh segments and scores each segment before it
+trains on it (at 1M steps on 3s5z_vs_3s6z with k = 5 its loss was 1.92, near ln 8 = 2.08: no
+sign of it memorising the replay).
 """
 
 from __future__ import annotations

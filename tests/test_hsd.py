@@ -14,7 +14,7 @@ from short_runs import greedy_and_random, train_short
 from short_runs import metrics as _metrics
 
 from rode.actor import Actor, run_episodes
-from rode.config import Config, ConfigError, build_config
+from rode.config import Config, ConfigError, build_config, map_preset
 from rode.envs.base import EnvSpec
 from rode.envs.registry import make_env
 from rode.episode_buffer import collate
@@ -44,6 +44,21 @@ def test_the_networks_are_hsds() -> None:
     forget = biases["bias_ih_l0"][128:256] + biases["bias_hh_l0"][128:256]
     assert torch.equal(forget, torch.ones(128))
     assert nets.skill_decoder.out.out_features == 8
+
+
+def test_hsd_picks_skills_every_10_steps_as_its_official_config() -> None:
+    """steps_per_assign = 10 in the official config.json, under the map preset and a --set;
+    RODE keeps its own interval."""
+    assert (
+        build_config("corridor", map_preset("corridor"), sets={"algo": "hsd"}).role_interval == 10
+    )
+    mine = build_config(
+        "corridor", map_preset("corridor"), sets={"algo": "hsd", "role_interval": 6}
+    )
+    assert mine.role_interval == 6
+    assert (
+        build_config("corridor", map_preset("corridor"), sets={"algo": "rode"}).role_interval == 5
+    )
 
 
 def test_skills_change_only_every_k_steps() -> None:
@@ -143,8 +158,11 @@ def test_hsd_learns_the_toy_task_above_random(tmp_path: Path) -> None:
 
 def test_hsd_learns_3m_above_random(tmp_path: Path) -> None:
     """3,000 steps and 32 test episodes: at 2,000 and 16 the greedy return of one seed swung
-    from 7.9 to 3.1 with a float-rounding change to the unroll (the same update to 6 digits)."""
+    from 7.9 to 3.1 with a float-rounding change to the unroll (the same update to 6 digits).
+    Skills every 5 steps: at the official 10 a 3m episode holds two or three skill choices, too
+    few for the high level to learn from in 3,000 steps (greedy 2.7 against random 2.1)."""
     sets = {"epsilon_anneal_steps": 2_000, "target_update_interval": 50, "eval_episodes": 32}
+    sets |= {"role_interval": 5}
     trainer = _train("3m", tmp_path, steps=3_000, eval_interval=3_000, **sets)
     learned, rand = greedy_and_random(trainer, "hsd 3m")
     assert learned >= 2.0 * rand, (learned, rand)

@@ -186,6 +186,8 @@ def test_curve_labels() -> None:
         run_info("n", map="3m", algo="roma", config={"roma_hypernet_layers": 1}),
         run_info("o", map="3m", algo="qplex", config={"samples_per_insert": 64.0}),
         run_info("p", map="3m", algo="qplex", config={"samples_per_insert": 32.0}),
+        run_info("q", map="3m", algo="hsd", config={"role_interval": 10}),
+        run_info("r", map="3m", algo="hsd", config={"role_interval": 5}),
     ]
     assert curve_labels(runs) == [
         "rode c=5",
@@ -204,6 +206,8 @@ def test_curve_labels() -> None:
         "roma first port",  # free envs, an update per episode: not with the official runner's
         "qplex",
         "qplex first port",  # one update per episode, not the official two
+        "hsd",
+        "hsd first port",  # skills every 5 steps, not the official 10
     ]
 
 
