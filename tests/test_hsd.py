@@ -49,16 +49,13 @@ def test_the_networks_are_hsds() -> None:
 def test_hsd_picks_skills_every_10_steps_as_its_official_config() -> None:
     """steps_per_assign = 10 in the official config.json, under the map preset and a --set;
     RODE keeps its own interval."""
-    assert (
-        build_config("corridor", map_preset("corridor"), sets={"algo": "hsd"}).role_interval == 10
-    )
-    mine = build_config(
-        "corridor", map_preset("corridor"), sets={"algo": "hsd", "role_interval": 6}
-    )
-    assert mine.role_interval == 6
-    assert (
-        build_config("corridor", map_preset("corridor"), sets={"algo": "rode"}).role_interval == 5
-    )
+
+    def interval(**sets: object) -> int:
+        return build_config("corridor", map_preset("corridor"), sets=sets).role_interval
+
+    assert interval(algo="hsd") == 10
+    assert interval(algo="hsd", role_interval=6) == 6
+    assert interval(algo="rode") == 5
 
 
 def test_skills_change_only_every_k_steps() -> None:
