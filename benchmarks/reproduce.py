@@ -53,7 +53,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from rode.analysis import attack_type_ari, moves_attacks_ari  # noqa: E402
-from rode.config import Algo, OutlierRule, algo_preset  # noqa: E402
+from rode.config import Algo, OutlierRule, keeps_algo_preset  # noqa: E402
 from rode.envs.registry import skirmish_map_name  # noqa: E402
 from rode.envs.skirmish import get_map  # noqa: E402
 from rode.envs.skirmish.batched import action_kinds  # noqa: E402
@@ -248,20 +248,17 @@ def cmd_list(args: argparse.Namespace) -> None:
     print(line)
 
 
-def _keeps_preset(run: Run) -> bool:
-    """Whether ``run`` leaves its algorithm's preset as it is: a first port that changed how
-    often it updates says nothing of the speed of the runs to go."""
-    sets = {item.split("=", 1)[0] for item in run.sets}
-    return not sets & set(algo_preset(Algo(run.algo), run.map))
-
-
 def _measured_speeds(queue: Queue) -> dict[tuple[str, str], float]:
-    """Median env steps per wall second of every logged run that keeps its algorithm's preset,
-    by (map, algorithm)."""
+    """Median env steps per wall second of every logged run that keeps its algorithm's preset
+    (a first port that changed how often it updates says nothing of the runs to go), by (map,
+    algorithm)."""
     seen: dict[tuple[str, str], list[float]] = {}
-    for run in filter(_keeps_preset, _runs([])):
+    for run in _runs([]):
         metrics = queue.run_dir(run) / "metrics.jsonl"
         if not metrics.exists():
+            continue
+        config = json.loads((queue.run_dir(run) / "run.json").read_text())["config"]
+        if not keeps_algo_preset(Algo(run.algo), run.map, config):
             continue
         rows = [json.loads(ln) for ln in metrics.read_text().splitlines()]
         rows = [r for r in rows if r["env_steps"] > SPEED_FROM]

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from rode.config import Ablation, Algo, Mixer, OutlierRule, algo_preset
+from rode.config import Ablation, Algo, Mixer, OutlierRule, keeps_algo_preset
 
 TARGET_PREFIXES = ("attack:", "heal:")
 
@@ -119,9 +119,9 @@ def curve_labels(runs: Sequence[dict[str, Any]]) -> list[str]:
     the outlier rule when it is not the paper's,
     ``c=<role_interval>`` when the role-based runs of that map use different intervals
     (QMIX and VDN have no roles, so no c), ROMA's mixer when it is not its official one-layer
-    QMIX, ``first port`` for a QPLEX or ROMA run without its official runner's preset
-    (``rode.config.algo_preset``: ours before session 44), and ``TD(lambda)`` when the targets
-    are not 1-step."""
+    QMIX, ``first port`` for a QPLEX, ROMA or HSD run without its official code's preset
+    (``rode.config.keeps_algo_preset``), and ``TD(lambda)`` when the targets are not
+    1-step."""
     intervals: dict[str, set[int]] = defaultdict(set)
     for run in runs:
         if run["algo"] == Algo.RODE:
@@ -141,8 +141,7 @@ def curve_labels(runs: Sequence[dict[str, Any]]) -> list[str]:
             label += f" c={run['config']['role_interval']}"
         if run["algo"] == Algo.ROMA and run["config"].get("roma_hypernet_layers", 1) != 1:
             label += " 2-layer mixer"
-        preset = algo_preset(Algo(run["algo"]), run["map"])
-        if any(run["config"].get(key) != value for key, value in preset.items()):
+        if not keeps_algo_preset(Algo(run["algo"]), run["map"], run["config"]):
             label += " first port"
         if run["config"].get("td_lambda", 0):
             label += f" TD({run['config']['td_lambda']:g})"

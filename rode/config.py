@@ -553,6 +553,12 @@ def algo_preset(algo: Algo, map_name: str) -> dict[str, Any]:
     return ROMA_PRESET if bare == "MMM2" else {**ROMA_PRESET, **ROMA_OFF_MMM2}
 
 
+def keeps_algo_preset(algo: Algo, map_name: str, config: dict[str, Any]) -> bool:
+    """Whether a run's stored config holds its algorithm's preset: one that does not is a
+    first port (ours before the audits), whose curves and speeds are not the preset's."""
+    return all(config.get(key) == value for key, value in algo_preset(algo, map_name).items())
+
+
 def build_config(
     map_name: str,
     preset: dict[str, Any],

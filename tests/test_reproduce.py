@@ -254,6 +254,7 @@ def test_list_estimates_what_is_left_from_the_speeds_logged_so_far(
     queue.run_dir(run).mkdir(parents=True)
     rows = [{"env_steps": s, "steps_per_s": 250.0} for s in (250_000, 500_000)]
     (queue.run_dir(run) / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (queue.run_dir(run) / "run.json").write_text(json.dumps({"config": {"algo": run.algo}}))
     args = argparse.Namespace(queue=queue, experiments=["benchmark", "outliers"], seeds=[0])
     reproduce.cmd_list(argparse.Namespace(**vars(args), maps=["5m_vs_6m", "3s_vs_5z"], algos=None))
     lines = capsys.readouterr().out.splitlines()
